@@ -1,0 +1,3 @@
+from torchtrack.cli import main
+
+raise SystemExit(main())
