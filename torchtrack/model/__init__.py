@@ -1,0 +1,58 @@
+"""The articulated subject model: URDF reading, tessellated parts and their nodes, kinematics."""
+
+from torchtrack.model.body import BodyModel, skew
+from torchtrack.model.tessellation import (
+    box_mesh,
+    clean_mesh,
+    cylinder_mesh,
+    farthest_point_sampling,
+    link_mesh,
+    node_epsilon,
+    sphere_mesh,
+    surface_nodes,
+    vertex_normals,
+    visual_mesh,
+)
+from torchtrack.model.urdf import (
+    JOINT_TYPES,
+    BoxGeometry,
+    CylinderGeometry,
+    MeshGeometry,
+    SphereGeometry,
+    UrdfDescription,
+    UrdfJoint,
+    UrdfLink,
+    UrdfOrigin,
+    UrdfVisual,
+    origin_matrix,
+    read_urdf,
+    rpy_matrix,
+)
+
+__all__ = [
+    "BodyModel",
+    "skew",
+    "read_urdf",
+    "UrdfDescription",
+    "UrdfLink",
+    "UrdfJoint",
+    "UrdfVisual",
+    "UrdfOrigin",
+    "MeshGeometry",
+    "BoxGeometry",
+    "CylinderGeometry",
+    "SphereGeometry",
+    "JOINT_TYPES",
+    "rpy_matrix",
+    "origin_matrix",
+    "cylinder_mesh",
+    "box_mesh",
+    "sphere_mesh",
+    "visual_mesh",
+    "link_mesh",
+    "clean_mesh",
+    "vertex_normals",
+    "node_epsilon",
+    "farthest_point_sampling",
+    "surface_nodes",
+]
