@@ -1,0 +1,313 @@
+"""Background subtraction: the subject's silhouette in one camera.
+
+The paper obtains "the region of interest by subtracting the current image from the known
+background". This module estimates the camera noise from the background itself, thresholds
+the background difference at a multiple of that noise, cleans the binary mask with a 3x3
+opening and closing, and drops small connected components.
+
+All work happens inside a region of interest (ROI) around the predicted silhouette, so a
+640x480 frame is never processed in full once tracking runs. Regions are integer pixel
+bounds ``(x0, y0, x1, y1)`` with ``x1``/``y1`` exclusive (pixel ``(0, 0)`` is the *centre*
+of the top-left pixel, so the ROI covers the continuous box ``[x0 - 0.5, x1 - 0.5)``).
+
+Connected components are labelled with :func:`scipy.ndimage.label` on the ROI (8-connected
+foreground): on CPU it costs well under a millisecond for a typical ROI, far less than
+``kornia.contrib.connected_components``, which iterates max-pooling until convergence.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy import ndimage
+
+from torchtrack.errors import ConfigError
+
+__all__ = [
+    "BackgroundModel",
+    "estimate_noise_sigma",
+    "subtract_background",
+    "clip_roi",
+    "pad_roi",
+    "roi_from_mask",
+    "dilate3",
+    "erode3",
+    "open_close3",
+    "remove_small_components",
+]
+
+Roi = tuple[int, int, int, int]
+
+# Immerkaer's mask: the difference of two Laplacians, blind to planar intensity ramps.
+_IMMERKAER = ((1.0, -2.0, 1.0), (-2.0, 4.0, -2.0), (1.0, -2.0, 1.0))
+_IMMERKAER_NORM = 6.0  # sqrt(sum of squared mask entries): the filtered noise has std 6 sigma
+
+
+def _as_chw(img: torch.Tensor, name: str = "image") -> torch.Tensor:
+    if not torch.is_tensor(img) or img.dim() not in (2, 3):
+        got = getattr(img, "shape", type(img).__name__)
+        raise ConfigError(None, f"{name} must be a (H, W) or (C, H, W) tensor, got {got}")
+    if not img.is_floating_point():
+        raise ConfigError(None, f"{name} must be a floating tensor in [0, 1], got {img.dtype}")
+    return img.unsqueeze(0) if img.dim() == 2 else img
+
+
+def estimate_noise_sigma(img: torch.Tensor, method: str = "mad") -> torch.Tensor:
+    r"""Standard deviation of additive white noise in an image, from the image alone.
+
+    The image is filtered with Immerkaer's 3x3 mask ``[[1,-2,1],[-2,4,-2],[1,-2,1]]``, which
+    cancels constant and linear intensity so that what is left is (mostly) noise, with standard
+    deviation :math:`6\sigma`.
+
+    * ``method="mad"`` (default): :math:`\sigma = 1.4826\,\mathrm{median}|I * N| / 6`. The
+      median ignores the minority of pixels on texture edges, so a textured background does
+      not inflate the estimate.
+    * ``method="immerkaer"``: Immerkaer's original
+      :math:`\sigma = \sqrt{\pi/2}\,\mathrm{mean}|I * N| / 6` (J. Immerkaer, CVIU 1996), exact
+      for flat images and biased upwards by texture.
+
+    Args:
+        img: image ``(H, W)`` or ``(C, H, W)``, values in [0, 1]; H, W >= 3.
+        method: ``"mad"`` or ``"immerkaer"``.
+
+    Returns:
+        sigma: ``()`` the noise standard deviation (the median over channels), in image units.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> img = 0.5 + 0.01 * torch.randn(200, 200, generator=g)
+        >>> abs(float(estimate_noise_sigma(img)) - 0.01) < 0.001
+        True
+    """
+    x = _as_chw(img)
+    if x.shape[-1] < 3 or x.shape[-2] < 3:
+        raise ConfigError(None, f"image too small for a noise estimate: {tuple(x.shape)}")
+    k = torch.tensor(_IMMERKAER, dtype=x.dtype, device=x.device).view(1, 1, 3, 3)
+    r = F.conv2d(x.unsqueeze(1), k).abs().flatten(1)  # (C, (H-2)(W-2)) valid region only
+    if method == "mad":
+        s = 1.482602218505602 * r.median(dim=1).values / _IMMERKAER_NORM
+    elif method == "immerkaer":
+        s = math.sqrt(math.pi / 2.0) * r.mean(dim=1) / _IMMERKAER_NORM
+    else:
+        raise ConfigError(None, f"unknown noise estimator {method!r} (use 'mad' or 'immerkaer')")
+    return s.median()
+
+
+@dataclass(frozen=True)
+class BackgroundModel:
+    """The static background of one camera and the threshold that separates the subject from it.
+
+    A pixel is foreground when ``max_c |frame_c - background_c| > threshold`` with
+    ``threshold = k_sigma * sqrt(2) * sigma + margin``: the ``sqrt(2)`` accounts for the noise
+    of both the frame and a single background image; ``k_sigma = 4`` leaves about 6e-5 false
+    positives per pixel under Gaussian noise (removed by the morphological clean-up), and
+    ``margin = 0.02`` (five 8-bit grey levels) absorbs quantisation, slight illumination drift
+    and compression.
+
+    Attributes:
+        background: ``(C, H, W)`` background image in [0, 1].
+        sigma: ``()`` per-pixel noise standard deviation of a frame.
+        k_sigma: multiple of the difference noise used as threshold (default 4).
+        margin: constant added to the threshold, in image units (default 0.02).
+    """
+
+    background: torch.Tensor
+    sigma: torch.Tensor
+    k_sigma: float = 4.0
+    margin: float = 0.02
+
+    @property
+    def threshold(self) -> float:
+        """The foreground threshold ``k_sigma * sqrt(2) * sigma + margin`` on the background difference."""
+        return float(self.k_sigma * math.sqrt(2.0) * float(self.sigma) + self.margin)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """Image size ``(width, height)``."""
+        return int(self.background.shape[-1]), int(self.background.shape[-2])
+
+    @classmethod
+    def from_images(
+        cls, backgrounds: torch.Tensor, k_sigma: float = 4.0, margin: float = 0.02, sigma: float | None = None
+    ) -> BackgroundModel:
+        """Build the model from one or several background images of the empty scene.
+
+        With several images the background is their mean and the noise is the temporal
+        standard deviation (the robust single-image estimator otherwise).
+
+        Args:
+            backgrounds: ``(H, W)``, ``(C, H, W)`` one image, or ``(N, C, H, W)`` N images.
+            k_sigma: see the class docstring.
+            margin: see the class docstring.
+            sigma: force the noise level instead of estimating it.
+
+        Returns:
+            the background model.
+        """
+        if not torch.is_tensor(backgrounds) or not backgrounds.is_floating_point():
+            raise ConfigError(None, "background must be a floating tensor in [0, 1]")
+        if k_sigma <= 0 or margin < 0:
+            raise ConfigError(None, f"need k_sigma > 0 and margin >= 0, got {k_sigma}, {margin}")
+        if backgrounds.dim() == 4:
+            bg = backgrounds.mean(0)
+            if sigma is None and backgrounds.shape[0] >= 2:
+                # pooled unbiased per-pixel variance over the images: the noise of one frame
+                est = backgrounds.var(dim=0, unbiased=True).mean().sqrt()
+            elif sigma is None:
+                est = estimate_noise_sigma(bg)
+        else:
+            bg = _as_chw(backgrounds, "background")
+            if sigma is None:
+                est = estimate_noise_sigma(bg)
+        if sigma is not None:
+            if sigma < 0:
+                raise ConfigError(None, f"sigma must be >= 0, got {sigma}")
+            est = torch.as_tensor(float(sigma), dtype=bg.dtype, device=bg.device)
+        s = est
+        return cls(background=bg, sigma=s.detach(), k_sigma=float(k_sigma), margin=float(margin))
+
+
+def clip_roi(roi: Roi | None, width: int, height: int) -> Roi:
+    """Clip an ROI ``(x0, y0, x1, y1)`` (``x1``, ``y1`` exclusive) to the image; ``None``: the full frame."""
+    if roi is None:
+        return (0, 0, int(width), int(height))
+    if len(roi) != 4:
+        raise ConfigError(None, f"roi must be (x0, y0, x1, y1), got {roi}")
+    x0, y0, x1, y1 = (int(math.floor(float(v))) for v in roi)
+    x0, y0 = max(0, min(x0, width)), max(0, min(y0, height))
+    x1, y1 = max(x0, min(x1, width)), max(y0, min(y1, height))
+    return (x0, y0, x1, y1)
+
+
+def pad_roi(roi: Roi, pad: int, width: int, height: int) -> Roi:
+    """Grow an ROI by ``pad`` pixels on every side and clip it to the image."""
+    x0, y0, x1, y1 = roi
+    return clip_roi((x0 - pad, y0 - pad, x1 + pad, y1 + pad), width, height)
+
+
+def roi_from_mask(mask: torch.Tensor, pad: int = 0) -> Roi | None:
+    """Bounding ROI of the ``True`` pixels of a ``(H, W)`` mask, padded; ``None`` when the mask is empty."""
+    rows = mask.any(dim=1).nonzero()
+    if rows.numel() == 0:
+        return None
+    cols = mask.any(dim=0).nonzero()
+    h, w = mask.shape[-2:]
+    return pad_roi((int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1), pad, w, h)
+
+
+def _max3(d: torch.Tensor) -> torch.Tensor:
+    """3x3 maximum filter of a ``(H, W)`` float image by shifted slices (cheaper than ``max_pool2d``)."""
+    r = d.clone()
+    torch.maximum(r[1:, :], d[:-1, :], out=r[1:, :])
+    torch.maximum(r[:-1, :], d[1:, :], out=r[:-1, :])
+    c = r.clone()
+    torch.maximum(c[:, 1:], r[:, :-1], out=c[:, 1:])
+    torch.maximum(c[:, :-1], r[:, 1:], out=c[:, :-1])
+    return c
+
+
+def dilate3(m: torch.Tensor) -> torch.Tensor:
+    """3x3 binary dilation of a boolean ``(..., H, W)`` mask by shifted slices (outside is ``False``)."""
+    r = m.clone()
+    r[..., 1:, :] |= m[..., :-1, :]
+    r[..., :-1, :] |= m[..., 1:, :]
+    c = r.clone()
+    c[..., :, 1:] |= r[..., :, :-1]
+    c[..., :, :-1] |= r[..., :, 1:]
+    return c
+
+
+def erode3(m: torch.Tensor) -> torch.Tensor:
+    """3x3 binary erosion of a boolean ``(..., H, W)`` mask (outside the image counts as ``True``,
+    so a shape touching the border is not eaten from it, as kornia's geodesic border does)."""
+    return ~dilate3(~m)
+
+
+def open_close3(m: torch.Tensor) -> torch.Tensor:
+    """Opening then closing with a 3x3 square: removes isolated pixels, then fills pinholes."""
+    return erode3(dilate3(dilate3(erode3(m))))
+
+
+def remove_small_components(
+    mask: torch.Tensor, min_area_fraction: float = 0.02, min_area_px: int = 20
+) -> torch.Tensor:
+    """Keep the 8-connected components of a ``(H, W)`` boolean mask whose area is at least
+    ``max(min_area_px, min_area_fraction * largest_area)``.
+
+    An empty mask stays empty. Labelling uses :func:`scipy.ndimage.label` on the CPU.
+    """
+    if not bool(mask.any()):
+        return mask
+    m = mask.detach().cpu().numpy()
+    lab, n = ndimage.label(m, structure=np.ones((3, 3), dtype=bool))
+    if n <= 1:
+        area = int(m.sum())
+        return mask if area >= min_area_px else torch.zeros_like(mask)
+    areas = np.bincount(lab.ravel(), minlength=n + 1)
+    areas[0] = 0
+    keep_min = max(float(min_area_px), float(min_area_fraction) * float(areas.max()))
+    keep = areas >= keep_min
+    keep[0] = False
+    return torch.from_numpy(keep[lab]).to(mask.device)
+
+
+def subtract_background(
+    frame: torch.Tensor,
+    model: BackgroundModel,
+    roi: Roi | None = None,
+    *,
+    clean: bool = True,
+    min_area_fraction: float = 0.02,
+    min_area_px: int = 20,
+    trim_half_contrast: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The soft background difference and the cleaned binary silhouette of one frame.
+
+    Only the pixels inside ``roi`` are processed; outside it both outputs are zero/``False``.
+    An empty silhouette is a normal result (an all-``False`` mask), not an error.
+
+    Args:
+        frame: ``(H, W)`` or ``(C, H, W)`` image in [0, 1], the same size and channels as the background.
+        model: the camera's :class:`BackgroundModel`.
+        roi: ``(x0, y0, x1, y1)`` pixel bounds, ``x1``/``y1`` exclusive, or ``None`` for the full frame.
+        clean: apply the 3x3 opening and closing and the small-component removal.
+        min_area_fraction: components smaller than this fraction of the largest one are dropped.
+        min_area_px: components smaller than this many pixels are dropped.
+        trim_half_contrast: drop boundary pixels whose difference is below half that of their
+            strongest 3x3 neighbour, so that the mask approximates the half-coverage region of an
+            anti-aliased silhouette rather than the (larger) region above the noise threshold.
+
+    Returns:
+        diff: ``(H, W)`` ``max_c |frame_c - background_c|`` inside the ROI, 0 outside.
+        mask: ``(H, W)`` boolean silhouette.
+    """
+    x = _as_chw(frame, "frame")
+    bg = model.background
+    if x.shape[0] != bg.shape[0] and x.shape[0] == 3 and bg.shape[0] == 1:
+        x = (0.299 * x[0] + 0.587 * x[1] + 0.114 * x[2]).unsqueeze(0)
+    if x.shape != bg.shape:
+        raise ConfigError(None, f"frame {tuple(x.shape)} does not match the background {tuple(bg.shape)}")
+    h, w = x.shape[-2:]
+    x0, y0, x1, y1 = clip_roi(roi, w, h)
+    diff = torch.zeros((h, w), dtype=x.dtype, device=x.device)
+    mask = torch.zeros((h, w), dtype=torch.bool, device=x.device)
+    if x1 <= x0 or y1 <= y0:
+        return diff, mask
+    d = (x[:, y0:y1, x0:x1] - bg[:, y0:y1, x0:x1].to(x)).abs().amax(dim=0)
+    m = d > model.threshold
+    if clean:
+        m = open_close3(m)
+        m = remove_small_components(m, min_area_fraction, min_area_px)
+    if trim_half_contrast and bool(m.any()):
+        # boundary pixels below half the contrast of their strongest neighbour are mostly
+        # background (coverage < 1/2): dropping them makes the mask the 1/2-coverage region
+        local = _max3(d)
+        edge = m & ~erode3(m)
+        m = m & ~(edge & (d < 0.5 * local))
+    diff[y0:y1, x0:x1] = d
+    mask[y0:y1, x0:x1] = m
+    return diff, mask
