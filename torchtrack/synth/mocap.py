@@ -1,0 +1,395 @@
+"""Real motion for synthetic sessions: a marker-based tennis serve retargeted to the model.
+
+The clip (``tennis_serve.c3d``, 50 Hz, Plug-in-Gait markers prefixed ``Derrick:``) is read
+with ezc3d. Short gaps (NaN) are interpolated linearly and the clip is cut to its longest
+clean stretch. Per frame:
+
+* a thorax frame is built from C7, CLAV, STRN and T10 (x forward, y left, z up);
+* the right (and, when its markers are clean, the left) shoulder, elbow, wrist (mid of the
+  two wrist markers) and finger markers are expressed in it, turned into segment directions
+  and re-scaled to the model's own segment lengths, giving target positions of the model's
+  elbow, wrist and fingertip;
+* the head orientation (LFHD RFHD LBHD RBHD) relative to the thorax, taken relative to its
+  mean over the clip's first half second, drives the neck joints;
+* damped-least-squares IK with continuity from the previous frame fits the arm joints, a
+  small least-squares problem fits the neck.
+
+The fit residuals are reported in :attr:`Motion.info`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchtrack.errors import SessionError
+from torchtrack.synth.protocols import Motion, dls_ik
+
+__all__ = ["default_mocap_path", "read_c3d", "fill_gaps", "longest_clean", "thorax_frames", "tennis_serve"]
+
+_PREFIX = "Derrick:"
+
+
+def default_mocap_path() -> Path:
+    """The tennis-serve clip: ``$TORCHTRACK_MOCAP_DIR``, ``<repo>/data/mocap`` or the shared data folder."""
+    name = "tennis_serve.c3d"
+    cands = []
+    if os.environ.get("TORCHTRACK_MOCAP_DIR"):
+        cands.append(Path(os.environ["TORCHTRACK_MOCAP_DIR"]) / name)
+    cands.append(Path(__file__).resolve().parents[2] / "data" / "mocap" / name)
+    cands.append(Path("/work/shared/data/mocap") / name)
+    for c in cands:
+        if c.is_file():
+            return c
+    return cands[0]
+
+
+def read_c3d(path: str | os.PathLike) -> tuple[list[str], np.ndarray, float]:
+    """Read marker trajectories.
+
+    Returns:
+        (labels without the subject prefix, points (F, M, 3) in metres with NaN gaps, rate in Hz).
+
+    Raises:
+        SessionError: the file is missing or unreadable.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SessionError(path, "motion-capture file not found (set TORCHTRACK_MOCAP_DIR)")
+    try:
+        import ezc3d
+
+        c = ezc3d.c3d(str(path))
+        pts = np.asarray(c["data"]["points"], dtype=np.float64)
+        labels = [str(s).split(":", 1)[-1] for s in c["parameters"]["POINT"]["LABELS"]["value"]]
+        rate = float(np.asarray(c["parameters"]["POINT"]["RATE"]["value"]).ravel()[0])
+        units = str(c["parameters"]["POINT"].get("UNITS", {}).get("value", ["m"])[0]).strip()
+    except Exception as exc:  # ezc3d raises plain RuntimeErrors
+        raise SessionError(path, f"cannot read C3D file ({exc})") from None
+    xyz = np.transpose(pts[:3], (2, 1, 0)).copy()  # (F, M, 3)
+    if units == "mm":
+        xyz *= 1e-3
+    xyz[np.all(xyz == 0, axis=2)] = np.nan  # some writers mark gaps with zeros
+    return labels, xyz, rate
+
+
+def fill_gaps(x: np.ndarray, max_gap: int = 10) -> np.ndarray:
+    """Linearly interpolate interior NaN runs of at most ``max_gap`` frames.
+
+    Args:
+        x: (F, ...) trajectory, NaN where missing.
+
+    Returns:
+        (F, ...) a copy with short interior gaps filled.
+    """
+    x = np.array(x, dtype=np.float64, copy=True)
+    flat = x.reshape(len(x), -1)
+    for j in range(flat.shape[1]):
+        col = flat[:, j]
+        bad = np.isnan(col)
+        if not bad.any() or bad.all():
+            continue
+        good = np.flatnonzero(~bad)
+        idx = np.flatnonzero(bad)
+        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+        for r in runs:
+            if r[0] > good[0] and r[-1] < good[-1] and len(r) <= max_gap:
+                col[r] = np.interp(r, good, col[good])
+    return flat.reshape(x.shape)
+
+
+def longest_clean(ok: np.ndarray) -> tuple[int, int]:
+    """(start, stop) of the longest run of True in a (F,) boolean array (stop exclusive)."""
+    ok = np.asarray(ok, dtype=bool)
+    best, cur = (0, 0), None
+    for i, v in enumerate(np.append(ok, False)):
+        if v and cur is None:
+            cur = i
+        elif not v and cur is not None:
+            if i - cur > best[1] - best[0]:
+                best = (cur, i)
+            cur = None
+    return best
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def thorax_frames(m: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Thorax frames from C7, CLAV, STRN, T10 (x forward, y left, z up).
+
+    Args:
+        m: marker name -> (F, 3).
+
+    Returns:
+        (R (F, 3, 3) thorax-to-world rotations, origin (F, 3)).
+    """
+    up = _unit(0.5 * (m["C7"] + m["CLAV"]) - 0.5 * (m["T10"] + m["STRN"]))
+    fwd = 0.5 * (m["CLAV"] + m["STRN"]) - 0.5 * (m["C7"] + m["T10"])
+    fwd = _unit(fwd - np.sum(fwd * up, -1, keepdims=True) * up)
+    left = np.cross(up, fwd)
+    return np.stack([fwd, left, up], axis=-1), 0.5 * (m["C7"] + m["CLAV"])
+
+
+def _head_frames(m: dict[str, np.ndarray]) -> np.ndarray:
+    fwd = _unit(0.5 * (m["LFHD"] + m["RFHD"]) - 0.5 * (m["LBHD"] + m["RBHD"]))
+    left = 0.5 * (m["LFHD"] + m["LBHD"]) - 0.5 * (m["RFHD"] + m["RBHD"])
+    left = _unit(left - np.sum(left * fwd, -1, keepdims=True) * fwd)
+    return np.stack([fwd, left, np.cross(fwd, left)], axis=-1)
+
+
+def _arm_links(model, side: str) -> tuple[list[int], np.ndarray]:
+    """Links and local points at the model's shoulder, elbow, wrist and fingertip of one side.
+
+    The shoulder and elbow are the origins of the child links of ``<side>_shoulder_flex`` and
+    ``<side>_elbow``; the wrist is the origin of the first link between the elbow and the
+    fingertip that lies away from the elbow (else a point on the forearm's line).
+
+    Returns:
+        (link indices (4,), points (4, 3) in those links' frames).
+    """
+    from torchtrack.errors import ModelError
+
+    names = list(model.link_names)
+    child = {j.name: j.child for j in model.description.joints}
+    tip = f"{side}_fingertip"
+    for need in (f"{side}_shoulder_flex", f"{side}_elbow"):
+        if need not in child:
+            raise ModelError(None, f"model has no joint {need} needed by the mocap protocol")
+    if tip not in names:
+        raise ModelError(None, f"model has no link {tip} needed by the mocap protocol")
+    sh, el, ti = (
+        names.index(child[f"{side}_shoulder_flex"]),
+        names.index(child[f"{side}_elbow"]),
+        names.index(tip),
+    )
+    chain = []
+    k = int(model.parent_index[ti])
+    while k >= 0 and k != el:
+        chain.append(k)
+        k = int(model.parent_index[k])
+    lp0 = model.link_poses(torch.zeros(1, model.n_dof, dtype=model.dtype))[0].detach().cpu().double().numpy()
+    pts = np.zeros((4, 3))
+    wrist = None
+    for k in reversed(chain):  # closest to the elbow first
+        if np.linalg.norm(lp0[k, :3, 3] - lp0[el, :3, 3]) > 0.05:
+            wrist = k
+            break
+    if wrist is None:  # the hand has no frame of its own: a point on the elbow-fingertip line
+        wrist = el
+        d = lp0[ti, :3, 3] - lp0[el, :3, 3]
+        pts[2] = lp0[el, :3, :3].T @ (d * (0.26 / 0.45))
+    return [sh, el, wrist, ti], pts
+
+
+def _arm_branches(du: np.ndarray, df: np.ndarray, side: str, rot_prev: float) -> list[np.ndarray]:
+    """Closed-form (flex, abd, rot, elbow) candidates for upper-arm / forearm directions.
+
+    For the assets' shoulder chain (flexion about -y, abduction about -x (right) / +x (left),
+    axial rotation about z (right) / -z (left), elbow about -y; the left arm is the mirror
+    image of the right one) the upper-arm direction is
+    ``u = (cos a sin f, -sin a, -cos a cos f)`` for the right arm, which has two solutions
+    ``(f, a)`` and ``(f + pi, pi - a)``. The results seed the numerical fit, which checks them.
+    """
+    m = np.array([1.0, -1.0, 1.0]) if side == "l" else np.ones(3)
+    u, f = du * m, df * m
+    out = []
+    a0 = float(np.arcsin(np.clip(-u[1], -1, 1)))
+    for a in (a0, np.pi - a0):
+        ca = np.cos(a)
+        if abs(ca) < 1e-6:
+            fl = 0.0
+        else:
+            fl = float(np.arctan2(u[0] / ca, -u[2] / ca))
+        fl = (fl + np.pi) % (2 * np.pi) - np.pi
+        if fl < -1.5:
+            fl += 2 * np.pi
+        a = (a + np.pi) % (2 * np.pi) - np.pi
+        c, s_ = np.cos(-fl), np.sin(-fl)
+        Ry = np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])
+        c, s_ = np.cos(-a), np.sin(-a)
+        Rx = np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+        fl_local = (Ry @ Rx).T @ f
+        beta = float(np.arccos(np.clip(np.dot(u, f), -1, 1)))
+        rot = float(np.arctan2(fl_local[1], fl_local[0])) if np.sin(beta) > 0.05 else rot_prev
+        out.append(np.array([fl, a, rot, beta]))
+    return out
+
+
+def _window(n_src: int, n_out: int, rate: float, fps: float, peak: int) -> np.ndarray:
+    """Source-frame times (fractional indices) of an output window placed around ``peak``."""
+    span = (n_out - 1) * rate / fps
+    start = peak - 0.6 * span
+    start = float(np.clip(start, 0.0, max(n_src - 1 - span, 0.0)))
+    return np.clip(start + np.arange(n_out) * rate / fps, 0, n_src - 1)
+
+
+def _interp(x: np.ndarray, s: np.ndarray) -> np.ndarray:
+    i0 = np.floor(s).astype(int)
+    i1 = np.minimum(i0 + 1, len(x) - 1)
+    a = (s - i0).reshape((-1,) + (1,) * (x.ndim - 1))
+    return x[i0] * (1 - a) + x[i1] * a
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def tennis_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0, *, path=None) -> Motion:
+    """The ``mocap`` protocol: a window of ``n_frames`` at ``fps`` around the fast serve.
+
+    ``seed`` is unused (the motion is recorded); it is accepted for a uniform signature.
+    """
+    del seed
+    path = default_mocap_path() if path is None else Path(path)
+    labels, xyz, rate = read_c3d(path)
+    need = [
+        "C7",
+        "CLAV",
+        "STRN",
+        "T10",
+        "RSHO",
+        "RELB",
+        "RWRA",
+        "RWRB",
+        "RFIN",
+        "LFHD",
+        "RFHD",
+        "LBHD",
+        "RBHD",
+    ]
+    left_need = ["LSHO", "LELB", "LWRA", "LWRB", "LFIN"]
+    missing = [n for n in need if n not in labels]
+    if missing:
+        raise SessionError(path, f"markers {missing} missing")
+    xyz = fill_gaps(xyz)
+    m_all = {n: xyz[:, labels.index(n)] for n in labels}
+    ok = np.all([~np.isnan(m_all[n]).any(1) for n in need], axis=0)
+    a, b = longest_clean(ok)
+    if b - a < 10:
+        raise SessionError(path, "no clean stretch of at least 10 frames")
+    m = {n: v[a:b] for n, v in m_all.items()}
+    n_src = b - a
+    wr = 0.5 * (m["RWRA"] + m["RWRB"])
+    speed = np.linalg.norm(np.diff(wr, axis=0), axis=1) * rate
+    peak = int(np.argmax(speed))
+    s = _window(n_src, n_frames, rate, fps, peak)
+    R_th, _ = thorax_frames(m)
+    R_hd = _head_frames(m)
+    R_rel = np.einsum("fji,fjk->fik", R_th, R_hd)  # head in thorax
+    n0 = max(1, int(round(0.5 * rate)))
+    from scipy.spatial.transform import Rotation
+
+    R_ref = Rotation.from_matrix(R_rel[:n0]).mean().as_matrix()
+    use_left = all(n in m for n in left_need) and not any(np.isnan(m[n]).any() for n in left_need)
+
+    def local(name: str) -> np.ndarray:  # markers in the thorax frame
+        return np.einsum("fji,fj->fi", R_th, m[name])
+
+    sides = ["r"] + (["l"] if use_left else [])
+    pts = {}
+    for sd in sides:
+        up = np.array([0.0, 0.0, 1.0])
+        S = local(f"{sd.upper()}SHO") - 0.04 * up  # joint centre below the acromion marker
+        E = local(f"{sd.upper()}ELB")
+        W = 0.5 * (local(f"{sd.upper()}WRA") + local(f"{sd.upper()}WRB"))
+        F = local(f"{sd.upper()}FIN")
+        pts[sd] = (_interp(_unit(E - S), s), _interp(_unit(W - E), s), _interp(_unit(F - W), s))
+    D_head = _interp(np.einsum("fij,kj->fik", R_rel, R_ref), s)  # rotation since neutral
+
+    names = list(model.joint_names)
+    J = {n: i for i, n in enumerate(names)}
+    dt = getattr(model, "dtype", torch.float64)
+    q = np.zeros(len(names))
+    lp0 = model.link_poses(torch.zeros(1, len(names), dtype=dt))[0].detach().cpu().double().numpy()
+    arm_info = {}
+    for sd in sides:
+        links, lpts = _arm_links(model, sd)
+        P = np.einsum("kij,kj->ki", lp0[links, :3, :3], lpts) + lp0[links, :3, 3]
+        lengths = np.linalg.norm(np.diff(P, axis=0), axis=1)
+        arm_info[sd] = (
+            links,
+            lpts,
+            P[0],
+            lengths,
+            [J[f"{sd}_{x}"] for x in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow")],
+        )
+    neck = [J[n] for n in ("neck_flex", "neck_lat", "neck_rot") if n in J]
+    head_link = next((i for i, n in enumerate(model.link_names) if n in ("head", "skull", "head_link")), None)
+    if head_link is None:
+        head_link = list(model.link_names).index("chin") if "chin" in model.link_names else None
+    R_head0 = lp0[head_link, :3, :3] if head_link is not None else np.eye(3)
+    lo = model.lower.detach().cpu().double().numpy()
+    hi = model.upper.detach().cpu().double().numpy()
+
+    out = np.zeros((n_frames, len(names)))
+    res_arm = np.zeros((n_frames, len(sides)))
+    res_head = np.zeros(n_frames)
+    from scipy.optimize import least_squares
+
+    for k in range(n_frames):
+        for si, sd in enumerate(sides):
+            links, lpts, S0, L, dofs = arm_info[sd]
+            du, df, dh = (p[k] for p in pts[sd])
+            e_t = S0 + L[0] * du
+            w_t = e_t + L[1] * df
+            f_t = w_t + L[2] * dh
+            tg = np.stack([e_t, w_t, f_t])
+            wts = np.array([1.0, 1.0, 0.3])
+            best = None
+            # continuation from the previous frame first; the closed-form branches only when it fits badly
+            for i, st in enumerate([q[dofs].copy()] + _arm_branches(du, df, sd, float(q[dofs[2]]))):
+                if i > 0 and k > 0 and best[2] < 0.02:
+                    break
+                q_try = q.copy()
+                q_try[dofs] = np.clip(st, lo[dofs], hi[dofs])
+                q_try, r = dls_ik(model, q_try, links[1:], lpts[1:], tg, dofs, weights=wts, q_posture=q_try,
+                                  posture_gain=0.02, null_space=False, damping=1e-2, tol=1e-6,
+                                  max_iter=120 if k == 0 else 30)
+                jump = float(np.linalg.norm(q_try[dofs] - q[dofs])) if k else 0.0
+                cost = r + 0.05 * jump  # 5 cm of residual per 1 rad of jump: continuity first
+                if best is None or cost < best[0]:
+                    best = (cost, q_try, r)
+            q = best[1]
+            x, _ = model.point_jacobian(torch.as_tensor(q, dtype=dt)[None], links[1:3], lpts[1:3])
+            x = x[0].detach().cpu().double().numpy()
+            res_arm[k, si] = float(np.sqrt(np.mean(np.sum((x - np.stack([e_t, w_t])) ** 2, 1))))
+        if neck and head_link is not None:
+            Rt = D_head[k] @ R_head0
+            qn0, qb = q[neck].copy(), q.copy()
+
+            def resid(v, qn0=qn0, Rt=Rt, qb=qb):
+                qq = qb.copy()
+                qq[neck] = v
+                Rm = model.link_poses(torch.as_tensor(qq, dtype=dt)[None])[0, head_link, :3, :3]
+                Rm = Rm.detach().cpu().double().numpy()
+                return np.concatenate([_rotvec(Rt.T @ Rm), 0.02 * (v - qn0)])
+
+            sol = least_squares(
+                resid, qn0, bounds=(lo[neck] - 1e-12, hi[neck] + 1e-12), xtol=1e-10, diff_step=1e-6
+            )
+            q[neck] = sol.x
+            res_head[k] = float(np.linalg.norm(resid(sol.x)[:3]))
+        out[k] = q
+    info = {
+        "source": str(path),
+        "source_rate_hz": rate,
+        "source_frames": [int(a + s[0]), int(a + s[-1])],
+        "serve_peak_frame": int(a + peak),
+        "serve_peak_wrist_speed_mps": float(speed[peak]),
+        "left_arm_follows_markers": bool(use_left),
+        "ik_residual_arm_rms_m": float(np.sqrt(np.mean(res_arm**2))),
+        "ik_residual_arm_max_m": float(res_arm.max()),
+        "ik_residual_head_max_rad": float(res_head.max()),
+        # joint-limit and gimbal-branch switches of the retargeted shoulder show up here
+        "max_joint_step_rad": float(np.abs(np.diff(out, axis=0)).max()) if n_frames > 1 else 0.0,
+    }
+    return Motion(
+        "mocap", "upper_body", tuple(names), out, float(fps), target=(0.1, 0.0, 1.55), extent=1.7, info=info
+    )
