@@ -115,12 +115,14 @@ def test_distorted_sphere_centroid_matches_projection():
 def test_shading_and_background_contrast():
     cam = _camera(f=300.0)
     bg = background_texture(cam.size, seed=3)
-    assert 0.4 < bg.mean() < 0.6 and bg.std() > 0.03
+    assert 0.15 < bg.mean() < 0.35 and bg.max() <= 0.4 and bg.std() > 0.03
     ren = Renderer([cam], backgrounds=[bg])
     out = ren.render(_sphere_scene(ren, [0.0, 0.0, 2.0], 0.3))[0]
     inside = out.coverage == 1
     assert abs(out.image[inside].mean() - bg[inside].mean()) > 0.1  # distinguishable on average
-    assert out.image[inside].std() > 0.02  # shaded, not flat
+    # even the shadowed rim stays brighter than the mean backdrop: the outline is observable
+    assert np.percentile(out.image[inside], 1) > bg.max() + 0.05
+    assert out.image[inside].std() > 0.01  # shaded, not flat
 
 
 def test_quantize_seeded():
@@ -144,7 +146,7 @@ def test_shape_error_rms():
         assert np.sqrt(np.mean(moved**2)) == pytest.approx(rms, rel=1e-6)
         # smooth (low frequency): neighbouring vertices move alike
         e = out.edges_unique
-        assert np.sqrt(np.mean((disp[e[:, 0]] - disp[e[:, 1]]) ** 2)) < 0.3 * rms
+        assert np.sqrt(np.mean((disp[e[:, 0]] - disp[e[:, 1]]) ** 2)) < 0.5 * rms  # white noise would give ~1.4 rms
     same, _ = deform_mesh(mesh, 0.003, np.random.default_rng(2))
     assert np.array_equal(
         np.asarray(same.vertices), np.asarray(deform_mesh(mesh, 0.003, np.random.default_rng(2))[0].vertices)

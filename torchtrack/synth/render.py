@@ -221,7 +221,7 @@ def _upsampled_noise(rng: np.random.Generator, shape: tuple[int, int], cell: flo
 
 
 def background_texture(size: tuple[int, int], seed: int) -> np.ndarray:
-    """A static, procedural, mid-grey studio background.
+    """A static, procedural, dark-grey studio backdrop.
 
     Smooth multi-scale noise, a vertical illumination gradient, a few soft-edged panels and
     thin straight lines (like wall joints and furniture edges), seeded and resolution-aware
@@ -232,11 +232,12 @@ def background_texture(size: tuple[int, int], seed: int) -> np.ndarray:
         seed: random seed.
 
     Returns:
-        (H, W) float64 intensities in [0, 1], mean close to 0.5.
+        (H, W) float64 intensities in [0, 1], mean close to 0.25, at most 0.40: a studio backdrop darker
+        than the subject's shadowed side (the paper's setting: a controlled static background).
     """
     w, h = int(size[0]), int(size[1])
     rng = np.random.default_rng(seed)
-    img = np.full((h, w), 0.5)
+    img = np.full((h, w), 0.25)
     for frac, amp in ((0.25, 0.06), (0.1, 0.04), (0.04, 0.025), (0.015, 0.015)):
         img += amp * _upsampled_noise(rng, (h, w), max(2.0, frac * w))
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -255,7 +256,7 @@ def background_texture(size: tuple[int, int], seed: int) -> np.ndarray:
         dist_line = np.abs(np.cos(th) * (xx - w / 2) + np.sin(th) * (yy - h / 2) - c)
         width = rng.uniform(0.6, 2.0) * max(1.0, w / 640)
         img += rng.uniform(-0.1, 0.1) * np.clip(1.0 - dist_line / width, 0.0, 1.0)
-    return np.clip(img, 0.12, 0.88)
+    return np.clip(img, 0.03, 0.40)
 
 
 def quantize(img: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -276,6 +277,10 @@ def quantize(img: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndar
 
 
 # ---------------------------------------------------------------------- shape error
+
+
+#: Default wavelength of the shape-error field, metres.
+SHAPE_ERROR_WAVELENGTH = 0.12
 
 
 def smooth_field(
@@ -312,7 +317,9 @@ def deform_mesh(
         mesh: the part mesh (any frame).
         rms: root-mean-square displacement over the vertices, in mesh units (0 returns a copy).
         rng: generator.
-        wavelength: field wavelength, default the mesh's bounding-box diagonal (>= 5 cm).
+        wavelength: field wavelength, default :data:`SHAPE_ERROR_WAVELENGTH` (12 cm: a few bumps
+            per body part, like the local errors of an acquired model, rather than one tilt of a
+            whole part).
 
     Returns:
         (deformed mesh, displacement (V,) along the normals of the returned mesh's vertices).
@@ -325,7 +332,7 @@ def deform_mesh(
     if rms <= 0 or len(v) == 0:
         return m, np.zeros(len(v))
     if wavelength is None:
-        wavelength = max(0.05, float(np.linalg.norm(np.ptp(v, axis=0))))
+        wavelength = SHAPE_ERROR_WAVELENGTH
     f = smooth_field(v, rng, wavelength=wavelength)
     f = f * (rms / max(float(np.sqrt(np.mean(f * f))), 1e-15))
     n = np.asarray(m.vertex_normals, dtype=np.float64)
@@ -351,8 +358,8 @@ class RenderSettings:
     """
 
     supersample: int = 4
-    ambient: float = 0.38
-    diffuse: float = 0.55
+    ambient: float = 0.6
+    diffuse: float = 0.4
     light: tuple[float, float, float] = (0.8, -0.45, 1.0)
     albedo: float = 0.92
     albedo_spread: float = 0.06
