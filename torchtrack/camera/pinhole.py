@@ -352,6 +352,13 @@ class Cameras:
     def _set(self, names, K, dist, rvec, R, t, sizes, r2_limit) -> None:
         self._names, self._K, self._dist, self._rvec, self._R = names, K, dist, rvec, R
         self._t, self._sizes, self._r2_limit = t, sizes, r2_limit
+        # decided once here (not per call: no device sync on the hot path)
+        self._distortion_free = not bool((dist != 0).any()) if dist.numel() else True
+
+    @property
+    def distortion_free(self) -> bool:
+        """True when every distortion coefficient is zero (projection skips the distortion model)."""
+        return self._distortion_free
 
     @classmethod
     def _from_parts(cls, names, K, dist, rvec, R, t, sizes, r2_limit) -> Cameras:
@@ -567,7 +574,10 @@ class Cameras:
         p = self._params(Xf)
         x, y, z = Xf.unbind(-1)
         zc = z.clamp(min=min_depth(Xf.dtype))
-        xd, yd = _distort(x / zc, y / zc, p["dist"], p["r2"])
+        if self._distortion_free:
+            xd, yd = x / zc, y / zc
+        else:
+            xd, yd = _distort(x / zc, y / zc, p["dist"], p["r2"])
         uv = torch.stack([p["fx"] * xd + p["skew"] * yd + p["cx"], p["fy"] * yd + p["cy"]], dim=-1)
         uv = uv.reshape(*batch, *uv.shape[1:])
         return (uv, self.valid_camera_points(Xc)) if return_valid else uv
@@ -619,7 +629,10 @@ class Cameras:
         eps = min_depth(Xf.dtype)
         zc = z.clamp(min=eps)
         a, b = x / zc, y / zc
-        _, _, dxa, dxb, dyb = _distort(a, b, p["dist"], p["r2"], jacobian=True)
+        if self._distortion_free:
+            dxa, dxb, dyb = torch.ones_like(a), torch.zeros_like(a), torch.ones_like(a)
+        else:
+            _, _, dxa, dxb, dyb = _distort(a, b, p["dist"], p["r2"], jacobian=True)
         fx, fy, sk = p["fx"], p["fy"], p["skew"]
         m00, m01 = fx * dxa + sk * dxb, fx * dxb + sk * dyb
         m10, m11 = fy * dxb, fy * dyb
