@@ -25,7 +25,7 @@ import math
 import os
 import re
 import shutil
-import sys
+import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,11 +42,6 @@ from torchtrack.io.results import (
     write_joints_csv,
     write_links_csv,
 )
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 __all__ = ["Session", "SessionWriter", "open_session", "describe_session", "frame_name"]
 

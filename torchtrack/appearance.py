@@ -1,0 +1,235 @@
+"""SynthesizeAppearance: the model's predicted appearance in every camera.
+
+For a predicted state the model's surface nodes are projected into every camera, the
+nodes on each part's *occluding contour* (normal orthogonal to the viewing ray) are
+found, and self-occlusion between parts is resolved so that a hidden node receives no
+force. Occlusion uses a coarse per-part depth buffer splatted from the part meshes'
+vertices and face centroids: a node is hidden when another part lies nearer to the
+camera in its cell; a visible contour node whose outward side is covered by another
+part lies on an *internal* edge, not on the silhouette outline, and is not matched to
+outline points either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["Appearance", "OccluderPoints", "synthesize_appearance"]
+
+
+@dataclass(frozen=True)
+class OccluderPoints:
+    """Dense surface samples of every part, used to splat the occlusion depth buffer.
+
+    Attributes:
+        points: (M, 3) in the frame of their link.
+        link: (M,) index into ``model.link_names``.
+        part: (M,) index into ``model.part_names``.
+    """
+
+    points: torch.Tensor
+    link: torch.Tensor
+    part: torch.Tensor
+
+    @classmethod
+    def from_model(cls, model, max_per_part: int = 2500) -> OccluderPoints:
+        pts, links, parts = [], [], []
+        for p, name in enumerate(model.part_names):
+            mesh = model.part_meshes[name]
+            v = np.asarray(mesh.vertices, dtype=np.float64)
+            c = np.asarray(mesh.triangles_center, dtype=np.float64)
+            s = np.concatenate([v, c], 0)
+            if len(s) > max_per_part:  # deterministic thinning
+                s = s[np.linspace(0, len(s) - 1, max_per_part).round().astype(np.int64)]
+            pts.append(s)
+            links.append(np.full(len(s), model.link_names.index(name)))
+            parts.append(np.full(len(s), p))
+        dtype, device = model.nodes_local.dtype, model.nodes_local.device
+        return cls(
+            torch.as_tensor(np.concatenate(pts), dtype=dtype, device=device),
+            torch.as_tensor(np.concatenate(links), device=device),
+            torch.as_tensor(np.concatenate(parts), device=device),
+        )
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """The synthesised appearance of the model for a batch of states.
+
+    Attributes:
+        x: (B, N, 3) world node positions.
+        n: (B, N, 3) world outward unit normals.
+        J: (B, N, 3, D) node Jacobians d x / d q.
+        uv: (B, C, N, 2) projected nodes, pixels.
+        depth: (B, C, N) depth along each camera's optical axis.
+        n_cam: (B, C, N, 3) normals in each camera frame.
+        visible: (B, C, N) in front of the camera, inside the image, not hidden by another part.
+        contour: (B, C, N) visible nodes on their part's occluding contour that lie on the
+            silhouette outline of the whole model.
+        part_visibility: (B, C, P) fraction of each part's camera-facing nodes that are not hidden
+            (a coarse visibility index).
+        roi: (B, C, 4) integer boxes (x0, y0, x1, y1), inclusive-exclusive, around the projected model.
+    """
+
+    x: torch.Tensor
+    n: torch.Tensor
+    J: torch.Tensor
+    uv: torch.Tensor
+    depth: torch.Tensor
+    n_cam: torch.Tensor
+    visible: torch.Tensor
+    contour: torch.Tensor
+    part_visibility: torch.Tensor
+    roi: torch.Tensor
+
+
+def _splat_depth(cell_idx: torch.Tensor, depth: torch.Tensor, part: torch.Tensor, n_parts: int, hw: tuple):
+    """Per-part minimum depth per cell. cell_idx/depth: (B, C, M); returns (B, C, P, h, w)."""
+    B, C, M = depth.shape
+    h, w = hw
+    flat = part.view(1, 1, M) * (h * w) + cell_idx
+    buf = depth.new_full((B, C, n_parts * h * w), float("inf"))
+    buf = buf.scatter_reduce(2, flat.expand(B, C, M), depth, reduce="amin", include_self=True)
+    buf = buf.view(B * C, n_parts, h, w)
+    # close the holes between splatted samples: a 3x3 minimum filter
+    buf = -F.max_pool2d(-buf, kernel_size=3, stride=1, padding=1)
+    return buf.view(B, C, n_parts, h, w)
+
+
+def synthesize_appearance(
+    model,
+    cameras,
+    q: torch.Tensor,
+    root: torch.Tensor | None = None,
+    *,
+    occluders: OccluderPoints | None = None,
+    cell_px: int = 4,
+    occlusion_tol: float = 0.03,
+    contour_cos: float = 0.35,
+    outline_probe_px: float = 6.0,
+    roi_margin_px: int = 40,
+    reuse: Appearance | None = None,
+) -> Appearance:
+    """Project the model for states ``q`` into every camera and find its occluding contours.
+
+    Args:
+        model: a :class:`~torchtrack.model.BodyModel`.
+        cameras: a :class:`~torchtrack.camera.Cameras` of C cameras.
+        q: (B, D) joint values.
+        root: (4, 4) or (B, 4, 4) pose of the model's root link in the world.
+        occluders: dense part samples for the occlusion buffer (built from the model when omitted).
+        cell_px: cell size of the occlusion buffer, pixels.
+        occlusion_tol: a node is hidden when another part is nearer than its depth minus this, metres.
+        contour_cos: nodes with |n . ray| below this are occluding-contour candidates.
+        outline_probe_px: distance along the outward image normal probed for covering parts, pixels.
+        roi_margin_px: margin of the region of interest around the projected model, pixels.
+        reuse: an appearance computed at a nearby state (the prediction) whose visibility, contour
+            and region masks are kept: only positions, normals and Jacobians are recomputed. The
+            iterated update uses this between its linearisations.
+
+    Returns:
+        The :class:`Appearance`.
+    """
+    if occluders is None:
+        occluders = OccluderPoints.from_model(model)
+    B = q.shape[0]
+    x, n, J = model.nodes_and_jacobian(q, root)
+    N = x.shape[1]
+    C = len(cameras)
+    Xc = cameras.world_to_camera(x)  # (B, C, N, 3)
+    uv = cameras.project_camera_points(Xc)
+    depth = Xc[..., 2]
+    n_cam = torch.einsum("cij,bnj->bcni", cameras.R.to(n), n)
+    if reuse is not None:
+        return Appearance(x, n, J, uv, depth, n_cam, reuse.visible, reuse.contour, reuse.part_visibility, reuse.roi)
+    ray = Xc / Xc.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(x.dtype).eps)
+    cos = (n_cam * ray).sum(-1)  # (B, C, N)
+
+    W = cameras.sizes[:, 0].to(x).view(1, C, 1)
+    H = cameras.sizes[:, 1].to(x).view(1, C, 1)
+    in_front = depth > 1e-3
+    inside = in_front & (uv[..., 0] >= -0.5) & (uv[..., 0] <= W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= H - 0.5)
+
+    # --- occlusion buffer from dense part samples --------------------------------------------
+    poses = model.link_poses(q, root)  # (B, L, 4, 4)
+    T = poses[:, occluders.link]  # (B, M, 4, 4)
+    occ = (T[..., :3, :3] @ occluders.points.unsqueeze(-1)).squeeze(-1) + T[..., :3, 3]
+    occ_c = cameras.world_to_camera(occ)
+    occ_uv = cameras.project_camera_points(occ_c)
+    occ_d = occ_c[..., 2]
+    w_cells = int((cameras.sizes[:, 0].max().item() + cell_px - 1) // cell_px)
+    h_cells = int((cameras.sizes[:, 1].max().item() + cell_px - 1) // cell_px)
+    P = len(model.part_names)
+
+    def cells(p_uv):
+        cx = torch.floor((p_uv[..., 0] + 0.5) / cell_px).long()
+        cy = torch.floor((p_uv[..., 1] + 0.5) / cell_px).long()
+        ok = (cx >= 0) & (cx < w_cells) & (cy >= 0) & (cy < h_cells)
+        return cy.clamp(0, h_cells - 1) * w_cells + cx.clamp(0, w_cells - 1), ok
+
+    occ_idx, occ_ok = cells(occ_uv)
+    occ_d = torch.where(occ_ok & (occ_d > 1e-3), occ_d, torch.full_like(occ_d, float("inf")))
+    zbuf = _splat_depth(occ_idx, occ_d, occluders.part, P, (h_cells, w_cells)).view(B, C, P, -1)
+
+    node_part = model.node_part
+    two = torch.topk(zbuf, k=min(2, P), dim=2, largest=False)  # nearest two parts per cell
+    best_d, best_p = two.values, two.indices  # (B, C, k, cells)
+
+    def other_part_depth(idx, part):
+        """Depth of the nearest part other than ``part`` in cells ``idx``. idx: (B, C, N)."""
+        d0 = torch.gather(best_d[:, :, 0], 2, idx)
+        p0 = torch.gather(best_p[:, :, 0], 2, idx)
+        if best_d.shape[2] == 1:
+            return torch.where(p0 == part, torch.full_like(d0, float("inf")), d0)
+        d1 = torch.gather(best_d[:, :, 1], 2, idx)
+        return torch.where(p0 == part, d1, d0)
+
+    node_idx, node_ok = cells(uv)
+    other = other_part_depth(node_idx, node_part.view(1, 1, N))
+    hidden = other < depth - occlusion_tol
+    visible = inside & node_ok & ~hidden
+
+    # --- occluding contour: normal orthogonal to the viewing ray, on the model's outline -----
+    on_rim = cos.abs() < contour_cos
+    n2d = n_cam[..., :2]
+    n2d = n2d / n2d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
+    probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N))
+    covered_outside = probe_ok & torch.isfinite(probe_other)
+    contour = visible & on_rim & ~covered_outside
+
+    # --- coarse visibility index per part -----------------------------------------------------
+    facing = inside & (cos < 0)
+    onehot = F.one_hot(node_part, P).to(x.dtype)  # (N, P)
+    n_facing = torch.einsum("bcn,np->bcp", facing.to(x.dtype), onehot)
+    n_vis = torch.einsum("bcn,np->bcp", (facing & ~hidden).to(x.dtype), onehot)
+    part_visibility = torch.where(n_facing > 0, n_vis / n_facing.clamp_min(1), torch.zeros_like(n_vis))
+
+    # --- regions of interest around the projected model --------------------------------------
+    big = torch.finfo(x.dtype).max
+    u = torch.where(inside, uv[..., 0], torch.full_like(uv[..., 0], big))
+    v = torch.where(inside, uv[..., 1], torch.full_like(uv[..., 1], big))
+    x0 = u.amin(-1)
+    y0 = v.amin(-1)
+    u = torch.where(inside, uv[..., 0], torch.full_like(uv[..., 0], -big))
+    v = torch.where(inside, uv[..., 1], torch.full_like(uv[..., 1], -big))
+    x1 = u.amax(-1)
+    y1 = v.amax(-1)
+    any_in = inside.any(-1)
+    Wc, Hc = cameras.sizes[:, 0].view(1, C), cameras.sizes[:, 1].view(1, C)
+    roi = torch.stack(
+        [
+            (x0 - roi_margin_px).floor().clamp(min=0).where(any_in, torch.zeros_like(x0)),
+            (y0 - roi_margin_px).floor().clamp(min=0).where(any_in, torch.zeros_like(y0)),
+            (x1 + roi_margin_px + 1).ceil().where(any_in, torch.zeros_like(x1)),
+            (y1 + roi_margin_px + 1).ceil().where(any_in, torch.zeros_like(y1)),
+        ],
+        -1,
+    ).long()
+    roi[..., 2] = torch.minimum(roi[..., 2], Wc.to(roi))
+    roi[..., 3] = torch.minimum(roi[..., 3], Hc.to(roi))
+    return Appearance(x, n, J, uv, depth, n_cam, visible, contour, part_visibility, roi)

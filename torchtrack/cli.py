@@ -1,0 +1,154 @@
+"""The ``torchtrack`` command line.
+
+Every sub-command is a thin layer over library functions. User mistakes
+(:class:`~torchtrack.errors.TorchtrackError`) are printed as one line and exit with
+status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from torchtrack.errors import TorchtrackError
+
+__all__ = ["main", "build_parser"]
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from torchtrack.io import describe_session, open_session
+
+    session = open_session(args.session, allow_outside_meshes=args.allow_outside_meshes)
+    model = session.load_model()
+    for cam in session.camera_names:  # decode one frame per camera: catches unreadable videos early
+        session.frame(cam, 0)
+    print(describe_session(session))
+    print(f"model: {len(model.part_names)} parts, {model.nodes_local.shape[0]} surface nodes")
+    print("ok")
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from torchtrack.synth.generate import run_from_args
+
+    out = run_from_args(args)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    import torch
+
+    from torchtrack.config import load_config
+    from torchtrack.pipeline import track_sessions
+
+    config = load_config(args.config)  # validated before any work starts
+    if args.no_progress:
+        config = config.replace(output={"progress": False})
+    sessions = [args.session, *args.more]
+    if len(sessions) == 1:
+        outs = [args.out]
+    else:
+        from pathlib import Path
+
+        outs = [str(Path(args.out) / Path(s).resolve().name) for s in sessions]
+    frames = None if args.frames is None else tuple(args.frames)
+    dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
+    infos = track_sessions(
+        sessions, outs, config, overwrite=args.overwrite, device=args.device, dtype=dtype, frames=frames,
+        config_source=args.config or "defaults",
+    )
+    for o, info in zip(outs, infos):
+        c = info["frame_counts"]
+        print(f"{o}: {c['tracked']} tracked, {c['predicted']} predicted-only, {c['lost']} lost "
+              f"({info['timings']['frames_per_s']:.1f} frames/s)")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from torchtrack.evaluate import evaluate, format_evaluation
+    from torchtrack.io.results import atomic_write_text
+
+    ev = evaluate(args.session, args.results)
+    print(format_evaluation(ev))
+    out = Path(args.json) if args.json else Path(args.results) / "eval.json"
+    atomic_write_text(out, ev.to_json())
+    print(f"\nwrote {out}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from torchtrack.demo import run_demo
+
+    run_demo(args.workdir, frames=args.frames, size=tuple(args.size), config_path=args.config)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from torchtrack import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="torchtrack",
+        description="Model-based 3D human motion capture from multi-camera occluding contours.",
+    )
+    parser.add_argument("--version", action="version", version=f"torchtrack {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("validate", help="check a session folder against the file contract")
+    p.add_argument("session", help="session folder")
+    p.add_argument(
+        "--allow-outside-meshes", action="store_true", help="let mesh paths point outside the session folder"
+    )
+    p.set_defaults(func=_cmd_validate)
+
+    from torchtrack.synth.generate import add_arguments
+
+    p = sub.add_parser("synth", help="write a synthetic session with ground truth")
+    add_arguments(p)
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("track", help="track a session (or several sharing model and rig, as one batch)")
+    p.add_argument("session", help="session folder")
+    p.add_argument("more", nargs="*", help="more sessions, tracked in the same batch")
+    p.add_argument("--out", required=True, help="result folder (with several sessions: a parent folder)")
+    p.add_argument("--config", help="TOML config (see configs/); defaults when omitted")
+    p.add_argument("--overwrite", action="store_true", help="replace earlier results")
+    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    p.add_argument("--frames", nargs=2, type=int, metavar=("START", "END"), help="frame range, END exclusive")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_track)
+
+    p = sub.add_parser("eval", help="errors of a result folder against the session's ground truth")
+    p.add_argument("session", help="session folder with ground_truth/")
+    p.add_argument("results", help="result folder written by 'torchtrack track'")
+    p.add_argument("--json", help="where to write the JSON (default RESULTS/eval.json)")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("demo", help="render, track and evaluate the paper's groove experiment")
+    p.add_argument("--workdir", default="torchtrack-demo", help="folder for the session, results and figure")
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
+    p.add_argument("--config", help="TOML config (defaults when omitted)")
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except TorchtrackError as exc:
+        print(f"torchtrack: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("torchtrack: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,265 @@
+"""Tracker settings: small frozen dataclasses, loaded from TOML files in ``configs/``.
+
+A config file has one table per settings group (``[filter]``, ``[evidence]``,
+``[matching]``, ``[selection]``, ``[model]``, ``[output]``). Every key is optional; an
+unknown table or key, a value of the wrong type or outside its range is a
+:class:`~torchtrack.errors.ConfigError` naming the file and the key, raised before any
+work starts. The config actually used is written back into every run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from torchtrack.errors import ConfigError
+
+__all__ = [
+    "FilterSettings",
+    "EvidenceSettings",
+    "MatchingSettings",
+    "SelectionSettings",
+    "ModelSettings",
+    "OutputSettings",
+    "TrackerConfig",
+    "load_config",
+    "config_to_dict",
+]
+
+
+def _range(lo: float | None = None, hi: float | None = None, *, lo_open=False, choices=None):
+    return {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """The extended Kalman filter (state u = (q_dot, q), system model u_dot = A u + w).
+
+    Attributes:
+        damping: c in A = [[-c I, 0], [I, 0]]; the paper uses c = 1 (velocity decays as e^{-c t}).
+        acc_std: standard deviation of the white generalised acceleration noise, rad/s^2 (m/s^2 for
+            prismatic joints); sets Q.
+        meas_std_px: standard deviation of one contour-point measurement along the contour normal, pixels.
+        iterations: Gauss-Newton iterations of the iterated EKF update (1 = plain EKF).
+        init_q_std: initial standard deviation of q around the session's [initial] values, rad.
+        init_qdot_std: initial standard deviation of q_dot, rad/s.
+        gate_chi2: Mahalanobis gate for one measurement (chi-square, 1 degree of freedom).
+        lost_nis: a frame is *lost* when the mean normalised innovation squared of its matches exceeds this.
+    """
+
+    damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
+    acc_std: float = field(default=30.0, metadata=_range(0.0, 1e4, lo_open=True))
+    meas_std_px: float = field(default=1.0, metadata=_range(0.0, 100.0, lo_open=True))
+    iterations: int = field(default=3, metadata=_range(1, 50))
+    init_q_std: float = field(default=0.02, metadata=_range(0.0, 10.0, lo_open=True))
+    init_qdot_std: float = field(default=0.5, metadata=_range(0.0, 100.0, lo_open=True))
+    gate_chi2: float = field(default=16.0, metadata=_range(0.0, 1e6, lo_open=True))
+    lost_nis: float = field(default=50.0, metadata=_range(0.0, 1e9, lo_open=True))
+
+
+@dataclass(frozen=True)
+class EvidenceSettings:
+    """Background subtraction, occluding contours and the smooth 2D contour model.
+
+    Attributes:
+        k_sigma: silhouette threshold in units of the background noise
+            (threshold = k_sigma * sqrt(2) * sigma + margin).
+        margin: constant added to the threshold, grey levels in [0, 1].
+        roi_margin_px: margin around the projected model's bounding box, pixels.
+        min_area_px: silhouette components smaller than this many pixels are dropped.
+        use_canny: weigh contour points by the support of Canny edges on the outline.
+        canny_low: Canny hysteresis low threshold.
+        canny_high: Canny hysteresis high threshold.
+        unsupported_weight: weight of contour points without a Canny edge nearby.
+        refine_radius_px: half-length of the sub-pixel search profile along the normal, pixels.
+        smoothness_px: smoothing length of the closed contour curve, pixels.
+        ctrl_spacing_px: control-point spacing of the contour curve, pixels.
+        contour_spacing_px: arc-length spacing of the contour samples z, pixels.
+    """
+
+    k_sigma: float = field(default=4.0, metadata=_range(0.0, 100.0, lo_open=True))
+    margin: float = field(default=0.02, metadata=_range(0.0, 1.0))
+    roi_margin_px: int = field(default=40, metadata=_range(0, 10000))
+    min_area_px: int = field(default=20, metadata=_range(0, 10**7))
+    use_canny: bool = True
+    canny_low: float = field(default=0.1, metadata=_range(0.0, 100.0, lo_open=True))
+    canny_high: float = field(default=0.2, metadata=_range(0.0, 100.0, lo_open=True))
+    unsupported_weight: float = field(default=0.3, metadata=_range(0.0, 1.0))
+    refine_radius_px: float = field(default=3.0, metadata=_range(0.0, 50.0, lo_open=True))
+    smoothness_px: float = field(default=2.0, metadata=_range(0.0, 1000.0))
+    ctrl_spacing_px: float = field(default=3.0, metadata=_range(0.25, 100.0))
+    contour_spacing_px: float = field(default=2.0, metadata=_range(0.25, 50.0))
+
+    def evidence_config(self):
+        """The :class:`~torchtrack.evidence.EvidenceConfig` these settings describe."""
+        from torchtrack.evidence import EvidenceConfig
+
+        return EvidenceConfig(
+            min_area_px=self.min_area_px, use_canny=self.use_canny, canny_low=self.canny_low,
+            canny_high=self.canny_high, unsupported_weight=self.unsupported_weight,
+            refine_radius=self.refine_radius_px, smoothness_px=self.smoothness_px,
+            ctrl_spacing_px=self.ctrl_spacing_px, sample_spacing_px=self.contour_spacing_px,
+        )
+
+
+@dataclass(frozen=True)
+class MatchingSettings:
+    """MatchAndMeasure: contour points to model nodes by the occluding-contour theorem.
+
+    Attributes:
+        eps_scale: multiplies each part's normal-variation epsilon_i in the test n . k_z >= epsilon_i.
+        max_distance_px: a contour point farther than this from every candidate node applies no force.
+        occlusion_tol_m: depth tolerance of the node visibility test, metres.
+    """
+
+    eps_scale: float = field(default=1.0, metadata=_range(0.0, 2.0))
+    max_distance_px: float = field(default=20.0, metadata=_range(0.0, 1e4, lo_open=True))
+    occlusion_tol_m: float = field(default=0.03, metadata=_range(0.0, 10.0))
+
+
+@dataclass(frozen=True)
+class SelectionSettings:
+    """SelectCameras.
+
+    Attributes:
+        method: ``"visible"`` uses every camera in which a part is visible; ``"all"`` every camera.
+        min_visibility: a part is visible from a camera when its visibility index is at least this.
+        max_cameras: at most this many cameras per part (m in the paper).
+    """
+
+    method: str = field(default="visible", metadata=_range(choices=("visible", "all")))
+    min_visibility: float = field(default=0.2, metadata=_range(0.0, 1.0))
+    max_cameras: int = field(default=8, metadata=_range(1, 1000))
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """The subject model.
+
+    Attributes:
+        node_budget: surface nodes kept per part (farthest-point subsampling).
+        allow_outside_meshes: let mesh paths point outside the session folder.
+    """
+
+    node_budget: int = field(default=600, metadata=_range(8, 10**6))
+    allow_outside_meshes: bool = False
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """What a run writes besides the results.
+
+    Attributes:
+        tensorboard: write TensorBoard event files under ``<out>/tb``.
+        progress: show a progress bar.
+    """
+
+    tensorboard: bool = True
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """All tracker settings."""
+
+    filter: FilterSettings = field(default_factory=FilterSettings)
+    evidence: EvidenceSettings = field(default_factory=EvidenceSettings)
+    matching: MatchingSettings = field(default_factory=MatchingSettings)
+    selection: SelectionSettings = field(default_factory=SelectionSettings)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    output: OutputSettings = field(default_factory=OutputSettings)
+
+    def replace(self, **groups: dict[str, Any]) -> TrackerConfig:
+        """A copy with some keys changed: ``cfg.replace(filter={"iterations": 5})``."""
+        return config_from_dict(_merge(config_to_dict(self), groups), source=None)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = {k: dict(v) for k, v in base.items()}
+    for group, values in over.items():
+        out.setdefault(group, {}).update(values)
+    return out
+
+
+def _check_value(f: dataclasses.Field, value: Any, where: str, source) -> Any:
+    default = f.default
+    meta = f.metadata
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(source, f"{where} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(source, f"{where} must be an integer, got {value!r}")
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(source, f"{where} must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(source, f"{where} must be finite, got {value!r}")
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(source, f"{where} must be a string, got {value!r}")
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(source, f"{where} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
+        op = ">" if meta.get("lo_open") else ">="
+        raise ConfigError(source, f"{where} = {value!r} is out of range: it must be {op} {lo}")
+    if hi is not None and value > hi:
+        raise ConfigError(source, f"{where} = {value!r} is out of range: it must be <= {hi}")
+    return value
+
+
+def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> TrackerConfig:
+    """Build a validated :class:`TrackerConfig` from nested dicts (the TOML tables)."""
+    groups = {f.name: f for f in fields(TrackerConfig)}
+    kwargs = {}
+    for group, values in data.items():
+        if group not in groups:
+            raise ConfigError(source, f"unknown table [{group}] (known: {', '.join(groups)})")
+        if not isinstance(values, dict):
+            raise ConfigError(source, f"[{group}] must be a table")
+        cls = groups[group].default_factory
+        known = {f.name: f for f in fields(cls)}
+        checked = {}
+        for key, value in values.items():
+            if not isinstance(key, str):
+                raise ConfigError(source, f"bad key {key!r} in [{group}]")
+            if key not in known:
+                raise ConfigError(source, f"unknown key '{key}' in [{group}] (known: {', '.join(known)})")
+            checked[key] = _check_value(known[key], value, f"[{group}] {key}", source)
+        kwargs[group] = cls(**checked)
+    cfg = TrackerConfig(**kwargs)
+    ev = cfg.evidence
+    if ev.canny_low > ev.canny_high:
+        raise ConfigError(source, f"[evidence] canny_low ({ev.canny_low}) must not exceed canny_high ({ev.canny_high})")
+    return cfg
+
+
+def load_config(path: str | Path | None) -> TrackerConfig:
+    """Load and validate a TOML config; ``None`` gives the defaults."""
+    if path is None:
+        return TrackerConfig()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(path, "config file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(path, f"cannot read config: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, f"malformed TOML: {exc}") from None
+    return config_from_dict(data, source=path)
+
+
+def config_to_dict(cfg: TrackerConfig) -> dict[str, dict[str, Any]]:
+    """Nested plain dicts, ready for ``tomli_w.dumps`` or JSON."""
+    return {f.name: dataclasses.asdict(getattr(cfg, f.name)) for f in fields(cfg)}

@@ -1,0 +1,188 @@
+"""MatchAndMeasure: occluding-contour points to model nodes, and the forces they apply.
+
+For every contour point z of a camera, with its contour-plane normal k_z, the candidate
+nodes S_i of part i are the visible occluding-contour nodes whose normal satisfies
+``n . k_z >= epsilon_i`` (the occluding-contour theorem: at the contour n is parallel to
+k_z). The nearest candidate in the image receives the point's force, which has the
+paper's two parts, ``f_im = z - x_proj`` and ``f_3D = n - k_z``.
+
+The measurement handed to the filter is the component of f_im along the image contour's
+normal (a point-to-curve distance): the component along the contour only says where on
+the discretised surface the nearest node happens to lie, and would bias the estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["ContourObservations", "Matches", "match_points", "contour_measurements"]
+
+
+@dataclass(frozen=True)
+class ContourObservations:
+    """Occluding-contour samples of every camera, padded to S points per camera.
+
+    Attributes:
+        z: (B, C, S, 2) contour points, pixels (undistorted pixel coordinates of the camera's K).
+        normal: (B, C, S, 2) outward unit normals of the image contour.
+        k: (B, C, S, 3) contour-plane unit normals k_z in the camera frame, pointing outwards.
+        weight: (B, C, S) confidence in (0, 1].
+        mask: (B, C, S) valid samples.
+    """
+
+    z: torch.Tensor
+    normal: torch.Tensor
+    k: torch.Tensor
+    weight: torch.Tensor
+    mask: torch.Tensor
+
+    @classmethod
+    def empty(cls, B: int, C: int, *, dtype=torch.float32, device="cpu") -> ContourObservations:
+        z = torch.zeros(B, C, 0, 2, dtype=dtype, device=device)
+        return cls(z, z.clone(), torch.zeros(B, C, 0, 3, dtype=dtype, device=device),
+                   torch.zeros(B, C, 0, dtype=dtype, device=device),
+                   torch.zeros(B, C, 0, dtype=torch.bool, device=device))
+
+    @classmethod
+    def stack(cls, per_camera: list[list[dict | None]], *, dtype=torch.float32, device="cpu"):
+        """Pad nested ``[b][c]`` dicts with keys z, normal, k, weight (or ``None``) into one batch."""
+        B, C = len(per_camera), len(per_camera[0])
+        S = max([0] + [len(e["z"]) for row in per_camera for e in row if e is not None])
+        out = {
+            "z": torch.zeros(B, C, S, 2, dtype=dtype, device=device),
+            "normal": torch.zeros(B, C, S, 2, dtype=dtype, device=device),
+            "k": torch.zeros(B, C, S, 3, dtype=dtype, device=device),
+            "weight": torch.zeros(B, C, S, dtype=dtype, device=device),
+        }
+        mask = torch.zeros(B, C, S, dtype=torch.bool, device=device)
+        for b, row in enumerate(per_camera):
+            for c, e in enumerate(row):
+                if e is None or len(e["z"]) == 0:
+                    continue
+                s = len(e["z"])
+                for key in out:
+                    out[key][b, c, :s] = torch.as_tensor(e[key], dtype=dtype, device=device)
+                mask[b, c, :s] = True
+        return cls(mask=mask, **out)
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Contour-point-to-node assignments.
+
+    Attributes:
+        node: (B, C, S) index of the node that receives each point's force (0 where invalid).
+        valid: (B, C, S) the point applies a force.
+        f_im: (B, C, S, 2) image force z - x_proj, pixels.
+        f_3d: (B, C, S, 3) normal force n - k_z (camera frame).
+        distance: (B, C, S) |f_im|, pixels.
+    """
+
+    node: torch.Tensor
+    valid: torch.Tensor
+    f_im: torch.Tensor
+    f_3d: torch.Tensor
+    distance: torch.Tensor
+
+
+def match_points(
+    obs: ContourObservations,
+    appearance,
+    node_part: torch.Tensor,
+    part_epsilon: torch.Tensor,
+    *,
+    camera_mask: torch.Tensor | None = None,
+    eps_scale: float = 1.0,
+    max_distance_px: float = 20.0,
+    chunk: int = 8,
+) -> Matches:
+    """MatchPoints and MeasureDifference for every camera at once.
+
+    Args:
+        obs: the contour observations.
+        appearance: the :class:`~torchtrack.appearance.Appearance` at the state being matched.
+        node_part: (N,) part of every node.
+        part_epsilon: (P,) normal-variation measure epsilon_i of every part.
+        camera_mask: (B, C, P) the cameras each part selected (all when omitted): contour points of a
+            camera apply forces only to the parts that selected it.
+        eps_scale: multiplies epsilon_i.
+        max_distance_px: points farther than this from every candidate apply no force.
+        chunk: batch elements processed at once (bounds the (S, N) distance matrices).
+
+    Returns:
+        The :class:`Matches`.
+    """
+    B, C, S = obs.mask.shape
+    eps = (part_epsilon * eps_scale).to(obs.z)[node_part]  # (N,)
+    cand = appearance.contour  # (B, C, N)
+    if camera_mask is not None:
+        cand = cand & camera_mask[:, :, node_part]
+    # only occluding-contour candidates enter the distance matrices: gather them, padded
+    n_cand = cand.sum(-1)
+    Nc = max(int(n_cand.max()) if cand.numel() else 0, 1)
+    order = torch.sort(cand.to(torch.int8), dim=-1, descending=True, stable=True).indices[..., :Nc]
+    ok_c = torch.gather(cand, 2, order)  # (B, C, Nc)
+    uv_c = torch.gather(appearance.uv, 2, order.unsqueeze(-1).expand(B, C, Nc, 2))
+    n_c = torch.gather(appearance.n_cam, 2, order.unsqueeze(-1).expand(B, C, Nc, 3))
+    eps_c = eps[order]  # (B, C, Nc)
+    inf = torch.tensor(float("inf"), dtype=obs.z.dtype, device=obs.z.device)
+    nodes, dists = [], []
+    for b0 in range(0, B, chunk):
+        sl = slice(b0, b0 + chunk)
+        dot = torch.einsum("bcsk,bcnk->bcsn", obs.k[sl], n_c[sl])
+        ok = (dot >= eps_c[sl].unsqueeze(2)) & ok_c[sl].unsqueeze(2) & obs.mask[sl].unsqueeze(3)
+        d2 = torch.cdist(obs.z[sl].flatten(0, 1), uv_c[sl].flatten(0, 1)).view(-1, C, S, Nc)
+        d2 = torch.where(ok, d2, inf)
+        best, idx = d2.min(dim=3)
+        nodes.append(torch.gather(order[sl], 2, idx))
+        dists.append(best)
+    node = torch.cat(nodes, 0)
+    distance = torch.cat(dists, 0)
+    valid = obs.mask & (distance <= max_distance_px)
+    node = torch.where(valid, node, torch.zeros_like(node))
+    uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))
+    n_m = torch.gather(appearance.n_cam, 2, node.unsqueeze(-1).expand(B, C, S, 3))
+    zero2 = torch.zeros_like(uv_m)
+    f_im = torch.where(valid.unsqueeze(-1), obs.z - uv_m, zero2)
+    f_3d = torch.where(valid.unsqueeze(-1), n_m - obs.k, torch.zeros_like(n_m))
+    distance = torch.where(valid, distance, torch.zeros_like(distance))
+    return Matches(node, valid, f_im, f_3d, distance)
+
+
+def contour_measurements(obs: ContourObservations, matches: Matches, appearance, cameras):
+    """The filter's measurement rows for a set of matches.
+
+    Each valid match gives one row: the residual ``r = m . (z - x_proj)`` (m the image
+    contour's outward normal) and its Jacobian with respect to the state u = (q_dot, q),
+    ``G = [0, m^T H R L]``, built from the projection Jacobian H, the camera rotation R and
+    the node Jacobian L (the paper's L_p = H R^-1 L in its notation).
+
+    Returns:
+        residual (B, M), G (B, M, 2D), weight (B, M), mask (B, M) with M = C * S.
+    """
+    B, C, S = matches.valid.shape
+    D = appearance.J.shape[-1]
+    node = matches.node
+    # world positions and Jacobians of the matched nodes
+    x = appearance.x  # (B, N, 3)
+    xm = torch.gather(x.unsqueeze(1).expand(B, C, -1, 3), 2, node.unsqueeze(-1).expand(B, C, S, 3))
+    Jm = torch.gather(
+        appearance.J.unsqueeze(1).expand(B, C, -1, 3, D), 2, node.view(B, C, S, 1, 1).expand(B, C, S, 3, D)
+    )  # (B, C, S, 3, D)
+    R = cameras.R.to(xm)
+    Xc = torch.einsum("cij,bcsj->bcsi", R, xm) + cameras.t.to(xm).view(1, C, 1, 3)  # each camera its points
+    Hc = cameras.projection_jacobian(Xc)  # (B, C, S, 2, 3) d uv / d Xc
+    Hw = Hc @ R.view(1, C, 1, 3, 3)  # d uv / d x_world
+    m = obs.normal
+    row = torch.einsum("bcsi,bcsij,bcsjd->bcsd", m, Hw, Jm)  # (B, C, S, D)
+    residual = (m * matches.f_im).sum(-1)
+    G = torch.cat([torch.zeros_like(row), row], -1)
+    mask = matches.valid
+    return (
+        residual.reshape(B, C * S),
+        G.reshape(B, C * S, 2 * D),
+        obs.weight.reshape(B, C * S),
+        mask.reshape(B, C * S),
+    )

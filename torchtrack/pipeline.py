@@ -1,0 +1,215 @@
+"""``torchtrack track``: sessions in, results out.
+
+Sessions that share a subject model, a rig and a frame rate are tracked together, as
+one batch of the filter. Each gets a result folder holding the files of
+SESSION_FORMAT.md, the config used (``config.toml``) and TensorBoard logs (``tb/``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import platform
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchtrack.config import TrackerConfig, config_to_dict
+from torchtrack.errors import TorchtrackError
+
+__all__ = ["track_sessions", "package_versions"]
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of torchtrack and the libraries that shape its results."""
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for name in ("torchtrack", "torch", "kornia", "pytorch-kinematics", "numpy", "trimesh", "scipy"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _model_key(session) -> str:
+    h = hashlib.sha256()
+    model_dir = Path(session.urdf_path).parent
+    for p in sorted(model_dir.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(model_dir)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _check_compatible(sessions) -> None:
+    first = sessions[0]
+    key = _model_key(first)
+    for s in sessions[1:]:
+        if s.fps != first.fps:
+            raise TorchtrackError(s.root, f"frame rate {s.fps} differs from {first.root}'s {first.fps}")
+        if _model_key(s) != key:
+            raise TorchtrackError(s.root, f"subject model differs from {first.root}'s: track them separately")
+        a, b = s.cameras, first.cameras
+        same = (
+            a.names == b.names
+            and torch.equal(a.K, b.K) and torch.equal(a.dist, b.dist)
+            and torch.equal(a.R, b.R) and torch.equal(a.t, b.t) and torch.equal(a.sizes, b.sizes)
+        )
+        if not same:
+            raise TorchtrackError(s.root, f"camera rig differs from {first.root}'s: track them separately")
+        if not np.allclose(s.root_pose(), first.root_pose()):
+            raise TorchtrackError(s.root, f"model root pose differs from {first.root}'s")
+
+
+def _frame_source(sessions, cameras):
+    from torchtrack.io import FrameError
+
+    def source(k: int):
+        out = []
+        for s in sessions:
+            row = []
+            for c in cameras.names:
+                if k >= s.n_frames:
+                    row.append("past the end of the session")
+                    continue
+                try:
+                    if s.has_masks:  # a precomputed silhouette replaces background subtraction
+                        row.append(torch.from_numpy(s.mask(c, k).astype(np.float32)))
+                    else:
+                        row.append(torch.from_numpy(s.frame(c, k)))
+                except FrameError as exc:
+                    row.append(f"unusable frame ({exc})")
+            out.append(row)
+        return out
+
+    return source
+
+
+def track_sessions(
+    session_dirs: Sequence[str | Path],
+    out_dirs: Sequence[str | Path],
+    config: TrackerConfig,
+    *,
+    overwrite: bool = False,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+    frames: tuple[int, int] | None = None,
+    config_source: str | None = None,
+) -> list[dict]:
+    """Track sessions (as one batch) and write one result folder each.
+
+    Args:
+        session_dirs: session folders; they must share model, rig and frame rate.
+        out_dirs: result folders, one per session.
+        config: the tracker settings.
+        overwrite: replace earlier results.
+        device: torch device of the filter and the model.
+        dtype: float32 or float64.
+        frames: (start, end) frame range, end exclusive (default: the whole sessions).
+        config_source: where the config came from (recorded in run.json).
+
+    Returns:
+        The run information written to each run.json.
+    """
+    import tomli_w
+    from tqdm.auto import tqdm
+
+    from torchtrack.io import open_session, write_results
+    from torchtrack.tblog import RunLogger
+    from torchtrack.tracker import Tracker, initial_state
+
+    if len(session_dirs) != len(out_dirs) or not session_dirs:
+        raise ValueError("give one output folder per session")
+    out_dirs = [Path(o) for o in out_dirs]
+    for o in out_dirs:
+        if (o / "run.json").exists() and not overwrite:
+            raise TorchtrackError(o, "results exist; pass --overwrite to replace them")
+    allow = config.model.allow_outside_meshes
+    sessions = [open_session(p, allow_outside_meshes=allow) for p in session_dirs]
+    _check_compatible(sessions)
+    first = sessions[0]
+    n_frames = max(s.n_frames for s in sessions)
+    start, end = (0, n_frames) if frames is None else frames
+    if not (0 <= start < end <= n_frames):
+        raise TorchtrackError(first.root, f"frame range {start}..{end} is outside 0..{n_frames}")
+
+    t_setup = time.perf_counter()
+    model = first.load_model(node_budget=config.model.node_budget, dtype=dtype, device=device)
+    cameras = first.cameras.to(device=device, dtype=dtype)
+    root = torch.as_tensor(first.root_pose(), dtype=dtype, device=device)
+    q0 = torch.stack([model.q_from_dict(s.initial) for s in sessions]).to(device=device, dtype=dtype)
+    backgrounds = [
+        [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in sessions
+    ]
+    tracker = Tracker(model, cameras, config, first.fps, root, backgrounds)
+    u0, P0 = initial_state(model, q0, config)
+    for o in out_dirs:
+        o.mkdir(parents=True, exist_ok=True)
+    logger = RunLogger(out_dirs, model.part_names, list(cameras.names)) if config.output.tensorboard else None
+    setup_s = time.perf_counter() - t_setup
+
+    reports = []
+    totals: dict[str, float] = {}
+    t_run = time.perf_counter()
+    bar = tqdm(total=end - start, desc="tracking", unit="frame", disable=not config.output.progress)
+    try:
+        for rep in tracker.motion_estimation(start, end, u0, P0, _frame_source(sessions, cameras)):
+            for key, v in rep.timings.items():
+                totals[key] = totals.get(key, 0.0) + v
+            if logger is not None:
+                logger.log(rep)
+            reports.append(
+                {"frame": rep.frame, "q": rep.q.detach().cpu().double(), "status": rep.status, "notes": rep.notes}
+            )
+            bar.update(1)
+    finally:
+        bar.close()
+        if logger is not None:
+            logger.close()
+    run_s = time.perf_counter() - t_run
+
+    frames_arr = np.array([r["frame"] for r in reports])
+    q_all = torch.stack([r["q"] for r in reports], 1)  # (B, T, D)
+    infos = []
+    cfg_dict = config_to_dict(config)
+    for b, (s, o) in enumerate(zip(sessions, out_dirs)):
+        keep = frames_arr < s.n_frames
+        fr = frames_arr[keep]
+        q = q_all[b, torch.as_tensor(keep)]
+        with torch.no_grad():
+            poses = model.to(dtype=torch.float64, device="cpu").link_poses(q, root.double().cpu())
+        status = [
+            {"frame": int(r["frame"]), "status": r["status"][b], "notes": r["notes"][b]}
+            for r in reports
+            if r["frame"] < s.n_frames
+        ]
+        counts = {k: sum(1 for x in status if x["status"] == k) for k in ("tracked", "predicted", "lost")}
+        info = {
+            "session": str(s.root),
+            "config": cfg_dict,
+            "config_source": config_source,
+            "versions": package_versions(),
+            "device": str(torch.device(device)),
+            "dtype": str(dtype).replace("torch.", ""),
+            "batch_size": len(sessions),
+            "timings": {
+                "setup_s": setup_s,
+                "tracking_s": run_s,
+                "frames_per_s": len(reports) / run_s if run_s > 0 else None,
+                "session_frames_per_s": len(reports) * len(sessions) / run_s if run_s > 0 else None,
+                "per_procedure_s": totals,
+            },
+            "frame_counts": counts,
+            "frames": status,
+        }
+        (o / "config.toml").write_text(tomli_w.dumps(cfg_dict), encoding="utf-8")
+        write_results(
+            o, joint_names=model.joint_names, frames=fr, times=fr / s.fps, q=q.numpy(),
+            link_names=model.link_names, link_poses=poses.numpy(), run_info=info, overwrite=overwrite,
+        )
+        infos.append(info)
+    return infos
