@@ -88,16 +88,22 @@ class Appearance:
 
 
 def _splat_depth(cell_idx: torch.Tensor, depth: torch.Tensor, part: torch.Tensor, n_parts: int, hw: tuple):
-    """Per-part minimum depth per cell. cell_idx/depth: (B, C, M); returns (B, C, P, h, w)."""
+    """Per-part minimum depth per cell. cell_idx/depth: (B, C, M).
+
+    Returns:
+        (B, C, P, h, w) with the holes between splatted samples closed by a 3x3 minimum
+        filter (for the occlusion test), and the raw splat (for the outline test, where a
+        dilated buffer would wrongly cover the parts' own rims).
+    """
     B, C, M = depth.shape
     h, w = hw
     flat = part.view(1, 1, M) * (h * w) + cell_idx
     buf = depth.new_full((B, C, n_parts * h * w), float("inf"))
     buf = buf.scatter_reduce(2, flat.expand(B, C, M), depth, reduce="amin", include_self=True)
-    buf = buf.view(B * C, n_parts, h, w)
+    raw = buf.view(B * C, n_parts, h, w)
     # close the holes between splatted samples: a 3x3 minimum filter
-    buf = -F.max_pool2d(-buf, kernel_size=3, stride=1, padding=1)
-    return buf.view(B, C, n_parts, h, w)
+    closed = -F.max_pool2d(-raw, kernel_size=3, stride=1, padding=1)
+    return closed.view(B, C, n_parts, h, w), raw.view(B, C, n_parts, h, w)
 
 
 def synthesize_appearance(
@@ -110,7 +116,7 @@ def synthesize_appearance(
     cell_px: int = 4,
     occlusion_tol: float = 0.03,
     contour_cos: float = 0.35,
-    outline_probe_px: float = 6.0,
+    outline_probe_px: float = 4.0,
     roi_margin_px: int = 40,
     reuse: Appearance | None = None,
 ) -> Appearance:
@@ -173,14 +179,15 @@ def synthesize_appearance(
 
     occ_idx, occ_ok = cells(occ_uv)
     occ_d = torch.where(occ_ok & (occ_d > 1e-3), occ_d, torch.full_like(occ_d, float("inf")))
-    zbuf = _splat_depth(occ_idx, occ_d, occluders.part, P, (h_cells, w_cells)).view(B, C, P, -1)
+    zbuf, zraw = _splat_depth(occ_idx, occ_d, occluders.part, P, (h_cells, w_cells))
+    zbuf, zraw = zbuf.view(B, C, P, -1), zraw.view(B, C, P, -1)
 
     node_part = model.node_part
-    two = torch.topk(zbuf, k=min(2, P), dim=2, largest=False)  # nearest two parts per cell
-    best_d, best_p = two.values, two.indices  # (B, C, k, cells)
 
-    def other_part_depth(idx, part):
+    def other_part_depth(idx, part, buf):
         """Depth of the nearest part other than ``part`` in cells ``idx``. idx: (B, C, N)."""
+        two = torch.topk(buf, k=min(2, P), dim=2, largest=False)  # nearest two parts per cell
+        best_d, best_p = two.values, two.indices  # (B, C, k, cells)
         d0 = torch.gather(best_d[:, :, 0], 2, idx)
         p0 = torch.gather(best_p[:, :, 0], 2, idx)
         if best_d.shape[2] == 1:
@@ -189,7 +196,7 @@ def synthesize_appearance(
         return torch.where(p0 == part, d1, d0)
 
     node_idx, node_ok = cells(uv)
-    other = other_part_depth(node_idx, node_part.view(1, 1, N))
+    other = other_part_depth(node_idx, node_part.view(1, 1, N), zbuf)
     hidden = other < depth - occlusion_tol
     visible = inside & node_ok & ~hidden
 
@@ -198,7 +205,7 @@ def synthesize_appearance(
     n2d = n_cam[..., :2]
     n2d = n2d / n2d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
-    probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N))
+    probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N), zraw)
     covered_outside = probe_ok & torch.isfinite(probe_other)
     contour = visible & on_rim & ~covered_outside
 

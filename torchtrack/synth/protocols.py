@@ -204,18 +204,24 @@ def dls_ik(
 # ---------------------------------------------------------------------------- groove
 
 
-def groove(model, n_frames: int = 120, fps: float = 30.0, seed: int = 0) -> Motion:
-    """The groove experiment: one revolution of the right fingertip around the circle.
+#: Duration of one revolution of the groove experiment, seconds (a human pace).
+GROOVE_PERIOD_S = 4.0
 
-    The angle follows a smooth (minimum-jerk) speed profile from rest to rest; ``seed``
-    picks the starting angle. Only the four right-arm joints move.
+
+def groove(model, n_frames: int = 120, fps: float = 30.0, seed: int = 0) -> Motion:
+    """The groove experiment: the right fingertip slides once around the circle.
+
+    One revolution takes :data:`GROOVE_PERIOD_S` seconds whatever the clip length (the
+    default 120 frames at 30 fps are exactly one revolution; a shorter clip covers an arc,
+    a longer one rests at the end). The angle follows a smooth (minimum-jerk) speed profile
+    from rest to rest; ``seed`` picks the starting angle. Only the four right-arm joints move.
     """
     names = list(model.joint_names)
     dofs = _index(names, ["r_shoulder_flex", "r_shoulder_abd", "r_shoulder_rot", "r_elbow"])
     tip = _index(list(model.link_names), ["r_fingertip"])
     rng = np.random.default_rng(seed)
     theta0 = float(rng.uniform(0, 2 * np.pi))
-    tau = np.arange(n_frames) / max(n_frames - 1, 1)
+    tau = np.clip(np.arange(n_frames) / (GROOVE_PERIOD_S * fps - 1.0), 0.0, 1.0)
     theta = theta0 + 2 * np.pi * minimum_jerk(tau)
     targets = groove_circle(theta)
     posture = np.zeros(len(names))

@@ -1,0 +1,79 @@
+"""The command line: user mistakes are one line on stderr and exit status 2, never a traceback."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchtrack.cli import main
+
+
+def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "torchtrack", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "groove"
+    assert main(["synth", "groove", str(out), "--frames", "3", "--size", "160", "120", "--no-progress"]) == 0
+    return out
+
+
+def test_synth_session_validates(session, capsys):
+    assert main(["validate", str(session)]) == 0
+    out = capsys.readouterr().out
+    assert "front" in out and out.strip().endswith("ok")
+
+
+def test_validate_error_is_one_line_exit_2(session, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(session, broken)
+    shutil.rmtree(broken / "frames" / "side")
+    r = _run("validate", str(broken))
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("torchtrack: error: ")
+    assert "side" in lines[0]
+
+
+def test_malformed_toml_is_one_line_exit_2(session, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(session, broken)
+    (broken / "session.toml").write_text("[session\nfps = 30\n")
+    r = _run("validate", str(broken))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "session.toml" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_bad_config_fails_before_any_work(session, tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[filter]\niterations = 3\nwobble = 1\n")
+    out = tmp_path / "result"
+    r = _run("track", str(session), "--out", str(out), "--config", str(cfg))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "wobble" in r.stderr and "bad.toml" in r.stderr
+    assert not out.exists()  # nothing was started
+    cfg.write_text("[filter]\niterations = 0\n")
+    r = _run("track", str(session), "--out", str(out), "--config", str(cfg))
+    assert r.returncode == 2 and "out of range" in r.stderr and not out.exists()
+
+
+def test_synth_bad_protocol_exits_2():
+    r = _run("synth", "juggling", "/nonexistent/out")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_shipped_configs_are_valid():
+    from torchtrack.config import load_config
+
+    configs = sorted((Path(__file__).parents[1] / "configs").glob("*.toml"))
+    assert configs, "configs/ ships at least one config"
+    for path in configs:
+        load_config(path)
