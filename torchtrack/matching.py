@@ -177,7 +177,8 @@ def contour_measurements(obs: ContourObservations, matches: Matches, appearance,
     Hw = Hc @ R.view(1, C, 1, 3, 3)  # d uv / d x_world
     m = obs.normal
     row = torch.einsum("bcsi,bcsij,bcsjd->bcsd", m, Hw, Jm)  # (B, C, S, D)
-    residual = (m * matches.f_im).sum(-1)
+    uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))
+    residual = torch.where(matches.valid, (m * (obs.z - uv_m)).sum(-1), torch.zeros_like(row[..., 0]))
     G = torch.cat([torch.zeros_like(row), row], -1)
     mask = matches.valid
     return (

@@ -1,0 +1,125 @@
+"""MatchAndMeasure on an analytic cylinder: the occluding-contour theorem in action.
+
+A vertical cylinder seen from the side has two straight occluding contours, the images of
+its two generator lines where the surface normal is orthogonal to the viewing ray. The
+exact contour points (with their k_z) must match nodes on those generators, with normals
+parallel to k_z and a vanishing image residual along the contour normal.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchtrack.appearance import synthesize_appearance
+from torchtrack.camera import Cameras
+from torchtrack.evidence import contour_plane_normals
+from torchtrack.matching import ContourObservations, contour_measurements, match_points
+from torchtrack.model import BodyModel
+
+R, LENGTH, DIST = 0.05, 0.4, 1.5
+
+URDF = f"""<?xml version="1.0"?>
+<robot name="cyl">
+  <link name="base"/>
+  <link name="rod">
+    <visual><geometry><cylinder radius="{R}" length="{LENGTH}"/></geometry></visual>
+  </link>
+  <joint name="turn" type="revolute">
+    <parent link="base"/><child link="rod"/><axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/>
+  </joint>
+</robot>
+"""
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cyl") / "cyl.urdf"
+    path.write_text(URDF)
+    model = BodyModel.from_urdf(path, node_budget=None, dtype=torch.float64)
+    cams = Cameras.look_at(["side"], [[DIST, 0.0, 0.0]], [[0.0, 0.0, 0.0]], size=(320, 240), focal=400.0)
+    return model, cams
+
+
+def _exact_contour(cams: Cameras, n: int = 40):
+    """Image points, outward normals and k_z of the cylinder's two occluding contours."""
+    phi = math.acos(R / DIST)  # tangent points of the rays from the camera centre to the circle
+    z = torch.linspace(-0.15, 0.15, n, dtype=torch.float64)
+    pts, normals3 = [], []
+    for s in (1.0, -1.0):
+        p = torch.stack([torch.full_like(z, R * math.cos(phi)), torch.full_like(z, s * R * math.sin(phi)), z], -1)
+        pts.append(p)
+        normals3.append(p * torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64) / R)
+    X = torch.cat(pts)
+    normals = torch.cat(normals3)
+    uv = cams.project(X)[0]
+    # the image contour is a vertical line; its outward 2D normal is the projected surface normal
+    nc = (cams.R[0] @ normals.T).T
+    m = nc[:, :2] / nc[:, :2].norm(dim=-1, keepdim=True)
+    t = torch.stack([-m[:, 1], m[:, 0]], -1)  # outward normal on the left: (-t_y, t_x) = m
+    k = contour_plane_normals(uv, t, cams.K[0], outward=m)
+    return uv, m, k, nc
+
+
+def test_contour_plane_normal_is_the_surface_normal(scene):
+    model, cams = scene
+    _, _, k, nc = _exact_contour(cams)
+    assert torch.allclose((k * nc).sum(-1), torch.ones(len(k), dtype=k.dtype), atol=1e-9)
+
+
+def test_outline_matches_generator_nodes(scene):
+    model, cams = scene
+    uv, m, k, _ = _exact_contour(cams)
+    S = len(uv)
+    obs = ContourObservations(
+        z=uv.view(1, 1, S, 2), normal=m.view(1, 1, S, 2), k=k.view(1, 1, S, 3),
+        weight=torch.ones(1, 1, S, dtype=torch.float64), mask=torch.ones(1, 1, S, dtype=torch.bool),
+    )
+    q = torch.zeros(1, 1, dtype=torch.float64)
+    app = synthesize_appearance(model, cams, q)
+    matches = match_points(obs, app, model.node_part, model.part_epsilon, max_distance_px=10.0)
+    assert bool(matches.valid.all()), "every exact contour point finds a node"
+    node = matches.node[0, 0]
+    n_cam = app.n_cam[0, 0, node]
+    # the matched nodes lie on the generators: their normals are parallel to k_z ...
+    assert float((n_cam * k).sum(-1).min()) >= float(model.part_epsilon[0]) - 1e-9
+    # ... hence nearly orthogonal to the viewing ray: k_z contains the ray, so |n . ray| <= sqrt(1 - eps^2)
+    x = app.x[0, node]
+    ray = x - cams.centres[0]
+    cos = (app.n[0, node] * ray / ray.norm(dim=-1, keepdim=True)).sum(-1).abs()
+    eps = float(model.part_epsilon[0])
+    assert float(cos.max()) <= math.sqrt(1 - eps**2) + 1e-3
+    assert float(cos.median()) < math.sin(2 * math.pi / 48)  # most within one tessellation step
+    # the residual along the contour normal is the sagitta of the matched node's offset from the exact
+    # rim, r (1 - n . k_z) in pixels at most: a fraction of a pixel
+    res, G, w, mask = contour_measurements(obs, matches, app, cams)
+    f_over_z = float(cams.K[0, 0, 0]) / (DIST - R)
+    sagitta = R * (1 - (n_cam * k).sum(-1)) * f_over_z
+    assert bool(mask.all())
+    assert bool((res.abs()[0] <= sagitta + 0.02).all()) and float(res.abs().max()) < 0.5
+    # no force from a camera the part did not select
+    none = torch.zeros(1, 1, 1, dtype=torch.bool)
+    assert not bool(match_points(obs, app, model.node_part, model.part_epsilon, camera_mask=none).valid.any())
+
+
+def test_measurement_jacobian_matches_finite_differences(scene):
+    """G = [0, m^T H R L] is the derivative of the measured normal distance."""
+    model, cams = scene
+    uv, m, k, _ = _exact_contour(cams)
+    S = len(uv)
+    obs = ContourObservations(
+        z=uv.view(1, 1, S, 2), normal=m.view(1, 1, S, 2), k=k.view(1, 1, S, 3),
+        weight=torch.ones(1, 1, S, dtype=torch.float64), mask=torch.ones(1, 1, S, dtype=torch.bool),
+    )
+    q = torch.full((1, 1), 0.1, dtype=torch.float64)
+    app = synthesize_appearance(model, cams, q)
+    matches = match_points(obs, app, model.node_part, model.part_epsilon, max_distance_px=10.0)
+    res, G, _, _ = contour_measurements(obs, matches, app, cams)
+    h = 1e-6
+    res_p, _, _, _ = contour_measurements(obs, matches, synthesize_appearance(model, cams, q + h), cams)
+    res_m, _, _, _ = contour_measurements(obs, matches, synthesize_appearance(model, cams, q - h), cams)
+    d_res = (res_p - res_m) / (2 * h)  # residual = m . (z - proj): its derivative is -G
+    torch.testing.assert_close(-d_res, G[..., 1], rtol=1e-5, atol=1e-6)

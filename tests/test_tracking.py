@@ -1,0 +1,120 @@
+"""End-to-end tracking on small synthetic sessions: accuracy, batch invariance, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchtrack.config import TrackerConfig
+from torchtrack.evaluate import evaluate
+from torchtrack.io import read_joints_csv
+from torchtrack.pipeline import track_sessions
+from torchtrack.synth.generate import synthesize
+
+QUIET = TrackerConfig().replace(output={"progress": False, "tensorboard": False})
+
+
+@pytest.fixture(scope="module")
+def groove(tmp_path_factory) -> Path:
+    return synthesize("groove", tmp_path_factory.mktemp("trk") / "groove", frames=10, progress=False)
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("small")
+    a = synthesize("groove", root / "a", frames=5, size=(320, 240), seed=0, progress=False)
+    b = synthesize("groove", root / "b", frames=5, size=(320, 240), seed=1, progress=False)
+    return a, b
+
+
+def test_short_groove_track_is_accurate(groove, tmp_path):
+    out = tmp_path / "result"
+    info = track_sessions([groove], [out], QUIET.replace(output={"tensorboard": True}))[0]
+    assert info["frame_counts"] == {"tracked": 10, "predicted": 0, "lost": 0}
+    for name in ("joints.csv", "links.csv", "kinematics.csv", "run.json", "config.toml"):
+        assert (out / name).is_file()
+    assert any((out / "tb").iterdir())
+    tip = evaluate(groove, out).link("r_fingertip")
+    # 640x480, noise 2 grey levels, 3 mm shape error, three orthogonal cameras at 2.5 m
+    assert tip.mean_mm < 6.0 and tip.max_mm < 12.0, tip
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["filter"]["iterations"] == QUIET.filter.iterations
+    assert len(run["frames"]) == 10 and run["versions"]["torch"]
+
+
+def test_batch_invariance(small, tmp_path):
+    """Sessions tracked in one batch give the results each gets alone."""
+    a, b = small
+    cfg = QUIET
+    kw = {"dtype": torch.float64}
+    track_sessions([a, b], [tmp_path / "ab_a", tmp_path / "ab_b"], cfg, **kw)
+    track_sessions([a], [tmp_path / "a"], cfg, **kw)
+    track_sessions([b], [tmp_path / "b"], cfg, **kw)
+    for batched, alone in (("ab_a", "a"), ("ab_b", "b")):
+        qa = read_joints_csv(tmp_path / batched / "joints.csv").q
+        qb = read_joints_csv(tmp_path / alone / "joints.csv").q
+        np.testing.assert_allclose(qa, qb, atol=1e-7)
+
+
+def _status(out: Path) -> list[dict]:
+    return json.loads((out / "run.json").read_text())["frames"]
+
+
+def test_missing_and_corrupt_frames_are_predicted_through(small, tmp_path):
+    src, _ = small
+    s = tmp_path / "s"
+    shutil.copytree(src, s)
+    for cam in ("front", "side", "top"):
+        (s / "frames" / cam / "000002.png").unlink()  # frame 2 missing everywhere
+    (s / "frames" / "side" / "000003.png").write_bytes(b"not a png")  # one corrupt frame
+    out = tmp_path / "out"
+    track_sessions([s], [out], QUIET)
+    st = _status(out)
+    assert st[2]["status"] == "predicted" and len(st[2]["notes"]) == 3
+    assert st[3]["status"] == "tracked" and "side" in st[3]["notes"][0]
+    assert [f["status"] for f in st[:2] + st[4:]] == ["tracked"] * 3
+    assert np.isfinite(read_joints_csv(out / "joints.csv").q).all()
+
+
+def test_empty_silhouette_is_predicted_through(small, tmp_path):
+    src, _ = small
+    s = tmp_path / "s"
+    shutil.copytree(src, s)
+    for cam in ("front", "side", "top"):  # the empty scene: nobody there at frame 1
+        shutil.copy(s / "background" / f"{cam}.png", s / "frames" / cam / "000001.png")
+    out = tmp_path / "out"
+    track_sessions([s], [out], QUIET)
+    st = _status(out)
+    assert st[1]["status"] == "predicted"
+    assert all("empty silhouette" in n for n in st[1]["notes"])
+    assert st[2]["status"] == "tracked"
+
+
+def test_subject_out_of_view_is_predicted(small, tmp_path):
+    src, _ = small
+    s = tmp_path / "s"
+    shutil.copytree(src, s)
+    text = (s / "session.toml").read_text()
+    (s / "session.toml").write_text(text.replace("[model]", "[model]\nroot_xyz = [40.0, 40.0, 1.0]", 1)
+                                    .replace("root_xyz = [\n    0.0,\n    0.0,\n    1.0,\n]\n", "", 1))
+    out = tmp_path / "out"
+    track_sessions([s], [out], QUIET)
+    st = _status(out)
+    assert all(f["status"] == "predicted" for f in st)
+    assert all("out of view" in n for f in st for n in f["notes"])
+
+
+def test_results_are_not_overwritten_by_accident(small, tmp_path):
+    from torchtrack.errors import TorchtrackError
+
+    a, _ = small
+    out = tmp_path / "out"
+    track_sessions([a], [out], QUIET)
+    with pytest.raises(TorchtrackError, match="results exist"):
+        track_sessions([a], [out], QUIET)
+    track_sessions([a], [out], QUIET, overwrite=True)
