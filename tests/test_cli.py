@@ -77,3 +77,9 @@ def test_shipped_configs_are_valid():
     assert configs, "configs/ ships at least one config"
     for path in configs:
         load_config(path)
+
+
+def test_default_config_file_matches_the_code():
+    from torchtrack.config import TrackerConfig, load_config
+
+    assert load_config(Path(__file__).parents[1] / "configs" / "default.toml") == TrackerConfig()

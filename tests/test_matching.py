@@ -123,3 +123,12 @@ def test_measurement_jacobian_matches_finite_differences(scene):
     res_m, _, _, _ = contour_measurements(obs, matches, synthesize_appearance(model, cams, q - h), cams)
     d_res = (res_p - res_m) / (2 * h)  # residual = m . (z - proj): its derivative is -G
     torch.testing.assert_close(-d_res, G[..., 1], rtol=1e-5, atol=1e-6)
+
+
+def test_node_rim_radius_of_a_cylinder(scene):
+    """The side nodes' smallest radius of curvature is the cylinder's radius."""
+    model, _ = scene
+    x, n = model.nodes_local, model.normals_local
+    side = (n[:, 2].abs() < 1e-6) & (x[:, 2].abs() < LENGTH / 2 - 0.02)
+    assert int(side.sum()) > 100
+    torch.testing.assert_close(model.node_radius[side], torch.full_like(model.node_radius[side], R), rtol=0.02, atol=0)

@@ -52,7 +52,7 @@ class FilterSettings:
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
-    acc_std: float = field(default=30.0, metadata=_range(0.0, 1e4, lo_open=True))
+    acc_std: float = field(default=10.0, metadata=_range(0.0, 1e4, lo_open=True))
     meas_std_px: float = field(default=1.0, metadata=_range(0.0, 100.0, lo_open=True))
     iterations: int = field(default=3, metadata=_range(1, 50))
     init_q_std: float = field(default=0.02, metadata=_range(0.0, 10.0, lo_open=True))
@@ -114,11 +114,14 @@ class MatchingSettings:
         eps_scale: multiplies each part's normal-variation epsilon_i in the test n . k_z >= epsilon_i.
         max_distance_px: a contour point farther than this from every candidate node applies no force.
         occlusion_tol_m: depth tolerance of the node visibility test, metres.
+        rim_correction: subtract the sagitta of a matched node's offset from the exact rim (from the
+            local surface radius and n . k_z) from its residual.
     """
 
     eps_scale: float = field(default=1.0, metadata=_range(0.0, 2.0))
     max_distance_px: float = field(default=20.0, metadata=_range(0.0, 1e4, lo_open=True))
     occlusion_tol_m: float = field(default=0.03, metadata=_range(0.0, 10.0))
+    rim_correction: bool = True
 
 
 @dataclass(frozen=True)

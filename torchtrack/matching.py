@@ -151,13 +151,21 @@ def match_points(
     return Matches(node, valid, f_im, f_3d, distance)
 
 
-def contour_measurements(obs: ContourObservations, matches: Matches, appearance, cameras):
+def contour_measurements(
+    obs: ContourObservations, matches: Matches, appearance, cameras, node_radius: torch.Tensor | None = None
+):
     """The filter's measurement rows for a set of matches.
 
     Each valid match gives one row: the residual ``r = m . (z - x_proj)`` (m the image
     contour's outward normal) and its Jacobian with respect to the state u = (q_dot, q),
     ``G = [0, m^T H R L]``, built from the projection Jacobian H, the camera rotation R and
     the node Jacobian L (the paper's L_p = H R^-1 L in its notation).
+
+    A matched node is rarely exactly on the rim: at an angle delta = acos(n . k_z) from it,
+    on a surface of local radius rho, it lies rho (1 - cos delta) inside the occluding
+    contour. With ``node_radius`` (rho per node) that sagitta is subtracted from the
+    residual, which removes the inward bias of discrete nodes (its small dependence on the
+    state is left out of G).
 
     Returns:
         residual (B, M), G (B, M, 2D), weight (B, M), mask (B, M) with M = C * S.
@@ -178,7 +186,13 @@ def contour_measurements(obs: ContourObservations, matches: Matches, appearance,
     m = obs.normal
     row = torch.einsum("bcsi,bcsij,bcsjd->bcsd", m, Hw, Jm)  # (B, C, S, D)
     uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))
-    residual = torch.where(matches.valid, (m * (obs.z - uv_m)).sum(-1), torch.zeros_like(row[..., 0]))
+    r = (m * (obs.z - uv_m)).sum(-1)
+    if node_radius is not None:
+        n_m = torch.gather(appearance.n_cam, 2, node.unsqueeze(-1).expand(B, C, S, 3))
+        cos = (n_m * obs.k).sum(-1).clamp(-1.0, 1.0)
+        fx = cameras.K.to(r)[:, 0, 0].view(1, C, 1)
+        r = r - node_radius.to(r)[node] * (1.0 - cos) * fx / Xc[..., 2].clamp_min(1e-3)
+    residual = torch.where(matches.valid, r, torch.zeros_like(r))
     G = torch.cat([torch.zeros_like(row), row], -1)
     mask = matches.valid
     return (

@@ -201,7 +201,9 @@ class Tracker:
                 obs, app, self.model.node_part, self.model.part_epsilon, camera_mask=camera_mask,
                 eps_scale=m.eps_scale, max_distance_px=m.max_distance_px,
             )
-            residual, G, weight, mask = contour_measurements(obs, matches, app, self.cameras)
+            residual, G, weight, mask = contour_measurements(
+                obs, matches, app, self.cameras, self.model.node_radius if m.rim_correction else None
+            )
             r_var = var / weight.clamp_min(1e-3)
             self.last_matches = matches
             return residual, G, r_var, mask

@@ -30,7 +30,7 @@ import torch
 import trimesh
 
 from torchtrack.errors import ModelError
-from torchtrack.model.tessellation import link_mesh, surface_nodes
+from torchtrack.model.tessellation import link_mesh, node_rim_radius, surface_nodes
 from torchtrack.model.urdf import UrdfDescription, origin_matrix, read_urdf
 
 __all__ = ["BodyModel", "skew"]
@@ -58,6 +58,7 @@ _TENSORS = (
     "node_part",
     "node_link",
     "node_epsilon",
+    "node_radius",
     "part_epsilon",
     "part_link",
     "parent_index",
@@ -100,6 +101,8 @@ class BodyModel:
             grouped by part in ``part_names`` order.
         node_part: ``(N,)`` index into ``part_names``; node_link: ``(N,)`` index into ``link_names``.
         node_epsilon: ``(N,)`` epsilon_m.
+        node_radius: ``(N,)`` smallest local radius of curvature of the surface at each node, metres
+            (the sagitta correction of occluding-contour matches uses it).
         part_epsilon: ``(P,)`` epsilon_i, the mean epsilon_m of the part's nodes.
         part_link: ``(P,)`` index into ``link_names`` of each part.
         parent_index: ``(L,)`` index of each link's parent link (-1 for the root link).
@@ -182,11 +185,13 @@ class BodyModel:
         # -- parts and nodes -----------------------------------------------------------------
         self.part_meshes: dict[str, trimesh.Trimesh] = {}
         nodes, normals, eps, node_part, node_link, part_eps, part_link = [], [], [], [], [], [], []
+        radii = []
         for link in desc.links:
             mesh = link_mesh(link, urdf_path=path)
             if mesh is None:
                 continue
-            x, n, e = surface_nodes(mesh, node_budget, seed=seed)
+            x, n, e, keep = surface_nodes(mesh, node_budget, seed=seed, return_index=True)
+            radii.append(node_rim_radius(mesh)[keep])
             p = len(self.part_meshes)
             self.part_meshes[link.name] = mesh
             nodes.append(x)
@@ -218,6 +223,7 @@ class BodyModel:
         self.nodes_local, self.normals_local = t(nodes_np), t(normals_np)
         self.node_part, self.node_link = t(node_part_np, torch.long), t(node_link_np, torch.long)
         self.node_epsilon, self.part_epsilon = t(cat(eps, (0,))), t(np.asarray(part_eps, dtype=float))
+        self.node_radius = t(cat(radii, (0,)))
         self.part_link = t(part_link_np, torch.long)
         self.parent_index = t(parent, torch.long)
         self.ancestry = t(ancestry, torch.bool)

@@ -230,6 +230,33 @@ def farthest_point_sampling(points: np.ndarray, k: int, seed: int = 0) -> np.nda
     return np.sort(chosen)
 
 
+def node_rim_radius(mesh: trimesh.Trimesh, normals: np.ndarray | None = None) -> np.ndarray:
+    """Smallest local radius of curvature at every vertex, metres (mesh units).
+
+    For every mesh edge the radius is the edge length over the angle between its vertices'
+    normals; a vertex takes the smallest over its edges (the cross-section of a limb, where
+    occluding contours run along the limb). Clamped to [1 mm, 1 m].
+
+    Args:
+        mesh: the part's mesh.
+        normals: (V, 3) unit vertex normals (computed when omitted).
+
+    Returns:
+        (V,) radii.
+    """
+    normals = vertex_normals(mesh) if normals is None else normals
+    v = np.asarray(mesh.vertices, dtype=float)
+    e = np.asarray(mesh.edges_unique)
+    rho = np.full(len(v), 1.0)
+    if len(e):
+        d = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+        ang = np.arccos(np.clip((normals[e[:, 0]] * normals[e[:, 1]]).sum(1), -1.0, 1.0))
+        r = d / np.maximum(ang, 1e-9)
+        np.minimum.at(rho, e[:, 0], r)
+        np.minimum.at(rho, e[:, 1], r)
+    return np.clip(rho, 1e-3, 1.0)
+
+
 def surface_nodes(mesh: trimesh.Trimesh, budget: int | None, seed: int = 0, *, return_index: bool = False):
     """A part's nodes: mesh vertices with their normals and epsilon_m.
 

@@ -277,10 +277,14 @@ def groove(model, n_frames: int = 120, fps: float = 30.0, seed: int = 0) -> Moti
 # ---------------------------------------------------------------------------- twoarm
 
 
-def _keyframe_path(keys: np.ndarray, n_frames: int) -> np.ndarray:
-    """Minimum-jerk segments through keyframes (K, D) spread evenly over ``n_frames``."""
+#: Duration of the two-arm motion, seconds: a shorter clip shows its beginning at the same pace.
+TWOARM_DURATION_S = 6.0
+
+
+def _keyframe_path(keys: np.ndarray, n_frames: int, fps: float, duration: float) -> np.ndarray:
+    """Minimum-jerk segments through keyframes (K, D) spread evenly over ``duration`` seconds."""
     n_seg = len(keys) - 1
-    s = np.arange(n_frames) / max(n_frames - 1, 1) * n_seg
+    s = np.clip(np.arange(n_frames) / (duration * fps - 1.0), 0.0, 1.0) * n_seg
     seg = np.minimum(s.astype(int), n_seg - 1)
     a = minimum_jerk(s - seg)[:, None]
     return keys[seg] * (1 - a) + keys[seg + 1] * a
@@ -326,7 +330,7 @@ def twoarm(model, n_frames: int = 180, fps: float = 30.0, seed: int = 0) -> Moti
         keys[:, J[f"r_{a}"]] = right[:, k]
         keys[:, J[f"l_{a}"]] = left[:, k]
     keys += rng.normal(0, 0.03, size=keys.shape) * (keys != 0)
-    q = _keyframe_path(keys, n_frames)
+    q = _keyframe_path(keys, n_frames, fps, TWOARM_DURATION_S)
     t = np.arange(n_frames) / fps
     dur = max(t[-1], 1e-6)
     for j in range(len(names)):  # small smooth wobble

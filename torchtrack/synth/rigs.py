@@ -48,7 +48,7 @@ def _forearm_eye(target: np.ndarray, distance: float) -> tuple[np.ndarray, np.nd
     from torchtrack.synth.protocols import SUBJECT_ROOT_XYZ, twoarm
 
     model = BodyModel.from_urdf(upper_body_urdf(), dtype=torch.float64)
-    motion = twoarm(model, 150, 30.0, 0)
+    motion = twoarm(model, 180, 30.0, 0)  # the whole motion; its middle pose
     q = torch.as_tensor(motion.q[len(motion.q) // 2])[None]
     T = model.link_poses(q)[0].numpy()
     li = list(model.link_names)
