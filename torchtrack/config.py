@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from torchtrack._files import read_toml
 from torchtrack.errors import ConfigError
 
 __all__ = [
@@ -250,16 +250,7 @@ def load_config(path: str | Path | None) -> TrackerConfig:
     if path is None:
         return TrackerConfig()
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(path, "config file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(path, f"cannot read config: {exc}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, f"malformed TOML: {exc}") from None
+    data = read_toml(path, ConfigError, missing="config file not found")
     return config_from_dict(data, source=path)
 
 

@@ -34,13 +34,9 @@ import numpy as np
 import tomli_w
 import torch
 
+from torchtrack._files import read_toml
 from torchtrack.camera.pinhole import Cameras, matrix_to_rodrigues
 from torchtrack.errors import CalibrationError
-
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib
 
 __all__ = ["load_calibration", "save_calibration"]
 
@@ -161,16 +157,7 @@ def load_calibration(path: str | PathLike, *, return_metadata: bool = False):
         CalibrationError: one line naming the file, the table and the key at fault.
     """
     path = Path(path)
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise CalibrationError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise CalibrationError(path, f"cannot read: {e}") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise CalibrationError(path, f"malformed TOML: {e}") from None
+    doc = read_toml(path, CalibrationError)
 
     cams = []
     for key, table in doc.items():

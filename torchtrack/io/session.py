@@ -25,7 +25,6 @@ import math
 import os
 import re
 import shutil
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from torchtrack._files import is_inside, read_toml
 from torchtrack.errors import SessionError
 from torchtrack.io.frames import FrameError, VideoReader, png_size, read_mask_png, read_png, write_png
 from torchtrack.io.results import (
@@ -315,17 +315,7 @@ class Session:
 # TOML helpers
 # ----------------------------------------------------------------------------------------
 def _load_toml(path: Path) -> dict:
-    if not path.is_file():
-        raise SessionError(path, "missing file" if not path.exists() else "not a file")
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except tomllib.TOMLDecodeError as exc:
-        raise SessionError(path, f"malformed TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise SessionError(path, "malformed TOML: not UTF-8 text") from None
-    except OSError as exc:
-        raise SessionError(path, f"cannot read the file ({exc.strerror or exc})") from None
+    return read_toml(path, SessionError, missing="missing file")
 
 
 def _is_number(v) -> bool:
@@ -350,14 +340,6 @@ def _vector3(path: Path, table: dict, section: str, key: str) -> tuple[float, fl
     if not all(math.isfinite(x) for x in v):
         raise SessionError(path, f"[{section}] {key} must be finite, got {v!r}")
     return tuple(float(x) for x in v)
-
-
-def _is_inside(path: Path, root: Path) -> bool:
-    try:
-        path.relative_to(root)
-    except ValueError:
-        return False
-    return True
 
 
 def _joint_list(names: Sequence[str], limit: int = 12) -> str:
@@ -451,7 +433,7 @@ def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False)
     if not model_dir.is_dir():
         raise SessionError(model_dir, "missing model folder (the subject model: a URDF and its meshes)")
     urdf_path = Path(os.path.abspath(root / urdf_rel))
-    if not allow_outside_meshes and not _is_inside(Path(os.path.realpath(urdf_path)), real_root):
+    if not allow_outside_meshes and not is_inside(Path(os.path.realpath(urdf_path)), real_root):
         raise SessionError(
             toml_path,
             f"[model] urdf {urdf_rel!r} lies outside the session folder (pass allow_outside_meshes=True)",

@@ -26,6 +26,7 @@ import defusedxml
 import defusedxml.ElementTree as SafeET
 import numpy as np
 
+from torchtrack._files import is_inside
 from torchtrack.errors import ModelError
 
 __all__ = [
@@ -260,7 +261,7 @@ class _Reader:
         else:
             candidates = [Path(filename) if os.path.isabs(filename) else urdf_dir / filename]
         resolved = [Path(os.path.realpath(c)) for c in candidates]
-        inside = [r for r in resolved if self.allow_outside or _is_inside(r, self.root)]
+        inside = [r for r in resolved if self.allow_outside or is_inside(r, self.root)]
         if not inside:
             raise self.fail(
                 f"{what} mesh {filename!r} resolves to {resolved[0]}, outside the model folder {self.root} "
@@ -372,14 +373,6 @@ class _Reader:
             float(lower),
             float(upper),
         )
-
-
-def _is_inside(path: Path, root: Path) -> bool:
-    try:
-        path.relative_to(root)
-    except ValueError:
-        return False
-    return True
 
 
 def read_urdf(
