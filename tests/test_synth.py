@@ -261,6 +261,24 @@ def test_mocap_ik_residual(upper_body):
     assert np.all(m.q >= lo - 1e-9) and np.all(m.q <= hi + 1e-9)
 
 
+def test_mocap_joint_trajectories_continuous(upper_body):
+    """The default clip (150 frames at 50 fps) is continuous: no IK branch switch, bounded fit."""
+    from torchtrack.synth.mocap import default_mocap_path, tennis_serve
+
+    if not default_mocap_path().is_file():
+        pytest.skip("tennis_serve.c3d not available")
+    m = tennis_serve(upper_body)
+    assert m.q.shape == (150, upper_body.n_dof) and m.fps == 50.0
+    step = np.abs(np.diff(m.q, axis=0)).max()
+    assert step < 0.35
+    assert m.info["max_joint_step_rad"] == pytest.approx(step)
+    # measured: RMS 0.045 m, max 0.23 m (the serve leaves the model's shoulder limits)
+    assert m.info["ik_residual_arm_rms_m"] < 0.06
+    assert m.info["ik_residual_arm_max_m"] < 0.30
+    lo, hi = upper_body.lower.numpy(), upper_body.upper.numpy()
+    assert np.all(m.q >= lo - 1e-9) and np.all(m.q <= hi + 1e-9)
+
+
 def test_mocap_gap_helpers():
     from torchtrack.synth.mocap import fill_gaps, longest_clean
 

@@ -11,8 +11,10 @@ clean stretch. Per frame:
   elbow, wrist and fingertip;
 * the head orientation (LFHD RFHD LBHD RBHD) relative to the thorax, taken relative to its
   mean over the clip's first half second, drives the neck joints;
-* damped-least-squares IK with continuity from the previous frame fits the arm joints, a
-  small least-squares problem fits the neck.
+* the arm joints are fitted over the whole clip so that they stay continuous (see
+  :func:`_solve_arm`: local minima per frame, a dynamic-programming choice among them, and a
+  trust-box tracking pass of at most :data:`MAX_ARM_STEP_RAD` per frame); a small
+  least-squares problem fits the neck.
 
 The fit residuals are reported in :attr:`Motion.info`.
 """
@@ -26,7 +28,7 @@ import numpy as np
 import torch
 
 from torchtrack.errors import SessionError
-from torchtrack.synth.protocols import Motion, dls_ik
+from torchtrack.synth.protocols import Motion
 
 __all__ = ["default_mocap_path", "read_c3d", "fill_gaps", "longest_clean", "thorax_frames", "tennis_serve"]
 
@@ -220,6 +222,166 @@ def _arm_branches(du: np.ndarray, df: np.ndarray, side: str, rot_prev: float) ->
     return out
 
 
+#: Largest change of an arm joint between consecutive output frames, radians (the trust box of the
+#: tracking IK; 0.3 rad per frame at 50 fps is 15 rad/s).
+MAX_ARM_STEP_RAD = 0.3
+_CONTINUITY_GAIN = 0.03  # metres of marker residual traded per radian of change from the previous frame
+_ARM_WEIGHTS = np.array([1.0, 1.0, 0.3])  # elbow, wrist, fingertip
+
+
+def _track_arm(
+    model,
+    q0: np.ndarray,
+    links: list[int],
+    points_local: np.ndarray,
+    targets: np.ndarray,
+    dofs: list[int],
+    weights: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    *,
+    reg: float,
+    n_iter: int,
+    ref: np.ndarray | None = None,
+    damping: float = 1e-3,
+    tol: float = 1e-7,
+) -> tuple[np.ndarray, float]:
+    """Box-constrained Levenberg-Marquardt IK of points on one arm with a continuity term.
+
+    Minimises ``sum_k w_k |x_k(q) - t_k|^2 + reg^2 |q - q0|^2`` over ``dofs`` inside
+    ``[lo, hi]`` (projected steps; a dof held at a bound by its gradient is frozen for that step);
+    ``q0`` is replaced by ``ref`` (A,) in the regulariser when given.
+
+    Args:
+        model: ``BodyModel`` with ``point_jacobian``.
+        q0: (D,) seed and continuity reference (the previous frame).
+        links: (K,) links carrying the points; points_local: (K, 3).
+        targets: (K, 3) in the model's root frame; weights: (K,).
+        dofs: (A,) active joints; lo, hi: (A,) box (joint limits intersected with the trust box).
+
+    Returns:
+        (q (D,), unweighted RMS point residual in metres).
+    """
+    dt = getattr(model, "dtype", None) or torch.float64
+    li = torch.as_tensor(np.asarray(links), dtype=torch.long)
+    pl = torch.as_tensor(np.asarray(points_local, dtype=np.float64), dtype=dt)
+    dofs = np.asarray(dofs)
+    q = np.asarray(q0, dtype=np.float64).copy()
+    q[dofs] = np.clip(q[dofs], lo, hi)
+    ref = np.asarray(q0, dtype=np.float64)[dofs] if ref is None else np.asarray(ref, dtype=np.float64)
+    sw = np.repeat(np.sqrt(weights), 3)
+    eye = np.eye(len(dofs))
+
+    def evaluate(qq):
+        x, J = model.point_jacobian(torch.as_tensor(qq, dtype=dt)[None], li, pl)
+        x = x[0].detach().cpu().double().numpy()
+        J = J[0].detach().cpu().double().numpy()[:, :, dofs].reshape(-1, len(dofs))
+        return x, J
+
+    x, J = evaluate(q)
+    for _ in range(n_iter):
+        e = (targets - x).reshape(-1) * sw
+        Jw = J * sw[:, None]
+        g = Jw.T @ e + reg**2 * (ref - q[dofs])  # descent direction of the cost
+        free = ~(((q[dofs] <= lo + 1e-12) & (g < 0)) | ((q[dofs] >= hi - 1e-12) & (g > 0)))
+        if not free.any():
+            break
+        A = Jw.T @ Jw + (damping**2 + reg**2) * eye
+        dq = np.zeros(len(dofs))
+        dq[free] = np.linalg.solve(A[np.ix_(free, free)], g[free])
+        step = np.max(np.abs(dq))
+        if step > 0.3:
+            dq *= 0.3 / step
+        q[dofs] = np.clip(q[dofs] + dq, lo, hi)
+        x, J = evaluate(q)
+        if step < tol:
+            break
+    res = float(np.sqrt(np.mean(np.sum((targets - x) ** 2, axis=1))))
+    return q, res
+
+
+_BRANCH_SIGMA_M = 0.02  # residual scale of the branch selection
+_BRANCH_JUMP_RAD = 0.15  # joint-change scale of the branch selection
+
+
+def _solve_arm(model, links, lpts, tg, dofs, du, df, side, lo, hi) -> np.ndarray:
+    """Temporally continuous arm IK over a clip.
+
+    1. Per frame, local minima of the marker fit within the joint limits, seeded by the
+       closed-form branches and by the previous frame's minima (so each minimum is followed).
+    2. Dynamic programming picks one minimum per frame minimising
+       ``sum (r_k / sigma)^2 + sum (|q_k - q_{k-1}| / s)^2``: branch switches only where the
+       branch followed so far leaves the joint limits for long enough to be worth it.
+    3. A forward tracking pass pulls towards the selected minima from the previous frame's
+       solution inside a trust box of :data:`MAX_ARM_STEP_RAD`, so a switch becomes a ramp of a
+       few frames (a larger residual there) instead of a jump.
+
+    Args:
+        tg: (F, 3, 3) targets of the elbow, wrist and fingertip; du, df: (F, 3) upper-arm and
+            forearm directions; lo, hi: (D,) joint limits.
+
+    Returns:
+        (F, A) joint values of ``dofs``.
+    """
+    dofs = np.asarray(dofs)
+    n = len(tg)
+    base = np.zeros(len(lo))
+    lo_a, hi_a = lo[dofs], hi[dofs]
+
+    def fit(seed, k, n_iter):
+        qq = base.copy()
+        qq[dofs] = seed
+        qq, r = _track_arm(model, qq, links, lpts, tg[k], dofs, _ARM_WEIGHTS, lo_a, hi_a, reg=1e-3,
+                           n_iter=n_iter, tol=1e-5)
+        return qq[dofs], r
+
+    cands: list[list[tuple[np.ndarray, float]]] = []
+    for k in range(n):
+        seeds = [(np.clip(b, lo_a, hi_a), 40) for b in _arm_branches(du[k], df[k], side, 0.0)]
+        if k == 0:
+            seeds.append((np.clip(np.zeros(len(dofs)), lo_a, hi_a), 40))
+        else:
+            seeds += [(c, 15) for c, _ in cands[-1]]
+        found: list[tuple[np.ndarray, float]] = []
+        for sd_, it in seeds:
+            qa, r = fit(sd_, k, it)
+            for i, (qb, rb) in enumerate(found):
+                if np.max(np.abs(qa - qb)) < 0.05:
+                    if r < rb:
+                        found[i] = (qa, r)
+                    break
+            else:
+                found.append((qa, r))
+        found.sort(key=lambda c: c[1])
+        cands.append(found[:4])
+    # Viterbi over the minima
+    cost = np.array([(r / _BRANCH_SIGMA_M) ** 2 for _, r in cands[0]])
+    back = []
+    for k in range(1, n):
+        prev = np.stack([c for c, _ in cands[k - 1]])
+        cur = np.stack([c for c, _ in cands[k]])
+        step = np.sum((cur[:, None] - prev[None]) ** 2, axis=2) / _BRANCH_JUMP_RAD**2  # (cur, prev)
+        tot = step + cost[None]
+        back.append(np.argmin(tot, axis=1))
+        cost = tot.min(axis=1) + np.array([(r / _BRANCH_SIGMA_M) ** 2 for _, r in cands[k]])
+    idx = [int(np.argmin(cost))]
+    for bk in reversed(back):
+        idx.append(int(bk[idx[-1]]))
+    sel = np.stack([cands[k][i][0] for k, i in enumerate(reversed(idx))])
+    # continuous tracking towards the selection
+    out = np.zeros((n, len(dofs)))
+    out[0] = sel[0]
+    for k in range(1, n):
+        qq = base.copy()
+        qq[dofs] = out[k - 1]
+        qq, _ = _track_arm(model, qq, links, lpts, tg[k], dofs, _ARM_WEIGHTS,
+                           np.maximum(lo_a, out[k - 1] - MAX_ARM_STEP_RAD),
+                           np.minimum(hi_a, out[k - 1] + MAX_ARM_STEP_RAD),
+                           reg=_CONTINUITY_GAIN, ref=sel[k], n_iter=20, tol=1e-5)
+        out[k] = qq[dofs]
+    return out
+
+
 def _window(n_src: int, n_out: int, rate: float, fps: float, peak: int) -> np.ndarray:
     """Source-frame times (fractional indices) of an output window placed around ``peak``."""
     span = (n_out - 1) * rate / fps
@@ -333,33 +495,21 @@ def tennis_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0, *
     res_head = np.zeros(n_frames)
     from scipy.optimize import least_squares
 
-    for k in range(n_frames):
-        for si, sd in enumerate(sides):
-            links, lpts, S0, L, dofs = arm_info[sd]
-            du, df, dh = (p[k] for p in pts[sd])
-            e_t = S0 + L[0] * du
-            w_t = e_t + L[1] * df
-            f_t = w_t + L[2] * dh
-            tg = np.stack([e_t, w_t, f_t])
-            wts = np.array([1.0, 1.0, 0.3])
-            best = None
-            # continuation from the previous frame first; the closed-form branches only when it fits badly
-            for i, st in enumerate([q[dofs].copy()] + _arm_branches(du, df, sd, float(q[dofs[2]]))):
-                if i > 0 and k > 0 and best[2] < 0.02:
-                    break
-                q_try = q.copy()
-                q_try[dofs] = np.clip(st, lo[dofs], hi[dofs])
-                q_try, r = dls_ik(model, q_try, links[1:], lpts[1:], tg, dofs, weights=wts, q_posture=q_try,
-                                  posture_gain=0.02, null_space=False, damping=1e-2, tol=1e-6,
-                                  max_iter=120 if k == 0 else 30)
-                jump = float(np.linalg.norm(q_try[dofs] - q[dofs])) if k else 0.0
-                cost = r + 0.05 * jump  # 5 cm of residual per 1 rad of jump: continuity first
-                if best is None or cost < best[0]:
-                    best = (cost, q_try, r)
-            q = best[1]
-            x, _ = model.point_jacobian(torch.as_tensor(q, dtype=dt)[None], links[1:3], lpts[1:3])
+    for si, sd in enumerate(sides):
+        links, lpts, S0, L, dofs = arm_info[sd]
+        du, df, dh = pts[sd]
+        e_t = S0 + L[0] * du
+        w_t = e_t + L[1] * df
+        tg = np.stack([e_t, w_t, w_t + L[2] * dh], axis=1)  # (n_frames, 3, 3)
+        out[:, dofs] = _solve_arm(model, links[1:], lpts[1:], tg, dofs, du, df, sd, lo, hi)
+        for k in range(n_frames):
+            x, _ = model.point_jacobian(torch.as_tensor(out[k], dtype=dt)[None], links[1:3], lpts[1:3])
             x = x[0].detach().cpu().double().numpy()
-            res_arm[k, si] = float(np.sqrt(np.mean(np.sum((x - np.stack([e_t, w_t])) ** 2, 1))))
+            res_arm[k, si] = float(np.sqrt(np.mean(np.sum((x - tg[k, :2]) ** 2, 1))))
+    for k in range(n_frames):
+        q = out[k].copy()
+        if k and neck:
+            q[neck] = out[k - 1, neck]  # continuity of the neck fit
         if neck and head_link is not None:
             Rt = D_head[k] @ R_head0
             qn0, qb = q[neck].copy(), q.copy()
@@ -387,7 +537,7 @@ def tennis_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0, *
         "ik_residual_arm_rms_m": float(np.sqrt(np.mean(res_arm**2))),
         "ik_residual_arm_max_m": float(res_arm.max()),
         "ik_residual_head_max_rad": float(res_head.max()),
-        # joint-limit and gimbal-branch switches of the retargeted shoulder show up here
+        # bounded by MAX_ARM_STEP_RAD for the arms (continuity of the retargeted shoulder)
         "max_joint_step_rad": float(np.abs(np.diff(out, axis=0)).max()) if n_frames > 1 else 0.0,
     }
     return Motion(
