@@ -44,6 +44,10 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from torchtrack.pipeline import track_sessions
 
     config = load_config(args.config)  # validated before any work starts
+    if args.threads is not None:
+        if args.threads < 1:
+            raise TorchtrackError(None, f"--threads must be at least 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
     if args.no_progress:
         config = config.replace(output={"progress": False})
     sessions = [args.session, *args.more]
@@ -120,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     p.add_argument("--frames", nargs=2, type=int, metavar=("START", "END"), help="frame range, END exclusive")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--threads", type=int, help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)"
+    )
     p.set_defaults(func=_cmd_track)
 
     p = sub.add_parser("eval", help="errors of a result folder against the session's ground truth")
