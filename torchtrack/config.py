@@ -52,7 +52,7 @@ class FilterSettings:
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
-    acc_std: float = field(default=10.0, metadata=_range(0.0, 1e4, lo_open=True))
+    acc_std: float = field(default=60.0, metadata=_range(0.0, 1e4, lo_open=True))
     meas_std_px: float = field(default=1.0, metadata=_range(0.0, 100.0, lo_open=True))
     iterations: int = field(default=2, metadata=_range(1, 50))
     init_q_std: float = field(default=0.02, metadata=_range(0.0, 10.0, lo_open=True))

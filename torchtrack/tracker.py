@@ -116,7 +116,7 @@ class Tracker:
             ]
             for row in backgrounds
         ]
-        self.K = self.cameras.K.to(torch.float32)
+        self.K = self.cameras.K.to(device="cpu", dtype=torch.float32)  # image evidence runs on the CPU
         self.evidence_config = ev.evidence_config()
 
     # -- the paper's procedures ------------------------------------------------------------------
