@@ -67,6 +67,33 @@ def _cmd_track(args: argparse.Namespace) -> int:
         c = info["frame_counts"]
         print(f"{o}: {c['tracked']} tracked, {c['predicted']} predicted-only, {c['lost']} lost "
               f"({info['timings']['frames_per_s']:.1f} frames/s)")
+        if args.export:
+            _export(o, args.export)
+    return 0
+
+
+_FORMATS = ("trc", "mot", "c3d", "bvh")
+
+
+def _formats(text: str) -> tuple[str, ...]:
+    fmts = tuple(f.strip().lower() for f in text.split(",") if f.strip())
+    bad = [f for f in fmts if f not in _FORMATS]
+    if bad or not fmts:
+        raise argparse.ArgumentTypeError(
+            f"unknown format(s) {', '.join(bad) or text!r}; choose from {', '.join(_FORMATS)}"
+        )
+    return fmts
+
+
+def _export(results: str, formats: tuple[str, ...]) -> None:
+    from torchtrack.export import export_results
+
+    for fmt, path in export_results(results, formats).items():
+        print(f"{fmt}: {path}")
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    _export(args.results, args.to)
     return 0
 
 
@@ -127,7 +154,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--threads", type=int, help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)"
     )
+    p.add_argument("--export", type=_formats, metavar="FORMATS", help="also export, e.g. trc,mot,c3d,bvh")
     p.set_defaults(func=_cmd_track)
+
+    p = sub.add_parser("export", help="export a result folder to TRC, MOT, C3D or BVH")
+    p.add_argument("results", help="result folder written by 'torchtrack track'")
+    p.add_argument("--to", type=_formats, default=_FORMATS, metavar="FORMATS", help="comma-separated: trc,mot,c3d,bvh")
+    p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("eval", help="errors of a result folder against the session's ground truth")
     p.add_argument("session", help="session folder with ground_truth/")
