@@ -74,8 +74,13 @@ def test_no_motion_and_pure_sliding_give_zero():
     cur = _circle(10.0, 64)
     assert float(observability_index(cur.view(1, 1, 1, 64, 2), cur.view(1, 1, 1, 64, 2))) == pytest.approx(0.0)
     # rotation of a circle about its centre (motion along its symmetry): the contour does not change
-    rot = _circle(10.0, 64, phase=0.05)
-    assert float(observability_index(cur.view(1, 1, 1, 64, 2), rot.view(1, 1, 1, 64, 2))) < 0.05
+    rot = _circle(10.0, 64, phase=2 * math.pi / 64)
+    same = observability_index(cur.view(1, 1, 1, 64, 2), rot.view(1, 1, 1, 64, 2))
+    assert float(same) == pytest.approx(0.0, abs=1e-9)
+    # off the nodes, only the chords' sagitta remains: << the annulus of a 1 % change of scale
+    half = _circle(10.0, 64, phase=math.pi / 64)
+    small = float(observability_index(cur.view(1, 1, 1, 64, 2), half.view(1, 1, 1, 64, 2)))
+    assert small < 2 * math.pi * 10.0 * 10.0 * (1 - math.cos(math.pi / 64)) < math.pi * (100 - 99**2 / 100)
 
 
 def test_batch_and_masks():

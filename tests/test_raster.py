@@ -204,3 +204,41 @@ def test_bad_inputs():
     with pytest.raises(ValueError):
         soft_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.zeros(1), K, size=(4, 4),
                         sigma_px=0.0)  # fmt: skip
+    with pytest.raises(ValueError):
+        soft_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 3]]), torch.zeros(1), K, size=(4, 4))
+    with pytest.raises(ValueError):
+        soft_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.ones(1), K, size=(4, 4), n_parts=1)
+    empty = soft_visibility(torch.ones(2, 1, 3, 3), torch.zeros(0, 3), torch.zeros(0), K, size=(4, 4), n_parts=2)
+    assert empty.index.shape == (2, 1, 2) and (empty.index == 0).all()
+
+
+def test_per_part_lists_match_concatenated():
+    a = trimesh.creation.icosphere(2, radius=0.3)
+    b = trimesh.creation.box(extents=[0.5, 0.5, 0.2])
+    a.apply_translation([0.05, 0.0, 2.0])
+    b.apply_translation([-0.15, 0.05, 2.5])
+    v, f, fp = _scene([a, b])
+    K = torch.tensor([[[60.0, 0, 23.5], [0, 60, 23.5], [0, 0, 1]]], dtype=F64)
+    whole = soft_visibility(torch.tensor(v)[None, None], torch.tensor(f), torch.tensor(fp), K, size=(48, 48))
+    lists = soft_visibility(
+        [torch.tensor(a.vertices)[None, None], torch.tensor(b.vertices)[None, None]],
+        [torch.tensor(a.faces), torch.tensor(b.faces)], None, K, size=(48, 48),
+    )  # fmt: skip
+    torch.testing.assert_close(lists.index, whole.index)
+    assert 0.1 < float(whole.index[0, 0, 1]) < 0.95
+
+
+def test_model_visibility_gradient_in_q_is_finite_float32():
+    from torchtrack import assets
+    from torchtrack.model import BodyModel
+
+    model = BodyModel.from_urdf(assets.upper_body_urdf())
+    meshes = part_meshes_tensors(model, max_faces_per_part=300)
+    centre = model.link_poses(torch.zeros(model.n_dof))[..., :3, 3].mean(0)
+    cams = Cameras.look_at(["a"], centre[None] + torch.tensor([[0.4, -2.5, 0.2]]), centre[None],
+                           up=torch.tensor([0.0, 0, 1]), size=(64, 48), focal=50.0, dtype=torch.float32)  # fmt: skip
+    q = (0.3 * torch.ones(2, model.n_dof)).requires_grad_(True)
+    r = model_visibility(model, cams, q, meshes=meshes, settings=RasterSettings(sigma_px=1.0, gamma=0.01))
+    assert r.index.shape == (2, 1, len(model.part_names))
+    r.index.sum().backward()
+    assert torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0

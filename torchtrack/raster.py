@@ -6,42 +6,46 @@ are ignored; a part counts as visible when ``VI >= 0.2``. This module computes b
 SoftRas-style soft rasteriser written in plain torch, so the index is differentiable in the
 vertex positions.
 
-Coverage. At a pixel centre ``p`` a projected triangle ``j`` covers with probability
-``cov_j(p) = sigmoid(d_j(p) / sigma)``, where ``d_j`` is the *exact* signed Euclidean distance
-from ``p`` to the triangle (positive inside): the minimum of the three point-to-segment
-distances, signed by the inside test. Distances to the edge *lines* are not used: they leak
-far outside sliver triangles.
+Coverage. At a pixel centre ``p`` part ``i`` covers with probability
+``c_i(p) = sigmoid(D_i(p) / sigma)``, where ``D_i`` is the *exact* signed Euclidean distance from
+``p`` to the part's projected outline, positive inside: the distance to the nearest outline edge
+*segment* (an edge between a front- and a back-facing triangle, or a boundary edge), signed by a
+hard inside test against the part's (front-facing) triangles. Distances to the edge *lines* are
+not used: they leak far outside sliver triangles. Unlike SoftRas's per-triangle union
+``1 - prod_j (1 - sigmoid(d_j / sigma))``, the edges *between* two front-facing triangles play no
+part, so a finely tessellated surface does not lose about ``sigma`` pixels of area per pixel of
+internal edge (5-10 % of a part at ``sigma = 0.5`` px), and a straight outline's soft area equals
+its hard area for any ``sigma`` (a disc of radius ``R`` gains ``pi^3 sigma^2 / 3``).
 
-Aggregation (sum within a part, probabilistic occlusion across parts, sorted per pixel).
-Within one part the coverages of its triangles are *summed* and clamped at 1: across an edge
-shared by two triangles ``sigmoid(d / sigma) + sigmoid(-d / sigma) = 1``, so a tessellated
-surface covers its interior exactly once (SoftRas's probabilistic union ``1 - prod (1 - cov)``
-would lose about ``sigma`` pixels of area per pixel of internal edge, 5-10 % of a finely meshed
-part). Each part has at a pixel the depth of its nearest fragment (perspective-correct,
-barycentrics clamped to the triangle). Parts occlude each other probabilistically: with the
-parts of a pixel sorted by depth, the visible weight of part ``p`` is
-``c_p * prod_{q nearer} (1 - c_q)``. The unoccluded area of a part is the sum of ``c_p`` over the
-pixels, its visible area the sum of the visible weights, so ``0 <= VI <= 1`` for any ``sigma``.
-Self-occlusion within a part does not change its projected area and is ignored. With
-``gamma > 0`` (metres) the hard order is replaced by a soft one,
+Aggregation (probabilistic occlusion across parts, sorted per pixel). Each part has at a pixel
+the depth of its nearest fragment (perspective-correct, barycentrics clamped to the triangle; for
+outline fragments the nearest point of the edge). With the parts of a pixel sorted by depth, the
+visible weight of part ``p`` is ``c_p * prod_{q nearer} (1 - c_q)``. The unoccluded area of a
+part is the sum of ``c_p`` over the pixels, its visible area the sum of its visible weights, so
+``0 <= VI <= 1`` for any ``sigma``. Self-occlusion within a part does not change its projected
+area and is ignored. With ``gamma > 0`` (metres) the hard order is replaced by a soft one,
 ``T_p = prod_{q != p} (1 - c_q * sigmoid((z_p - z_q) / gamma))`` (``P x P`` per pixel), which
 makes the index differentiable in depth too; ``gamma -> 0`` recovers the sorted product. The
-hard sort itself carries no gradient.
+hard sort and the inside test carry no gradient; the outline distances do.
 
-Culling. Each triangle enumerates only the pixel centres of its bounding box padded by
-``cutoff * sigma`` (beyond it ``cov < sigmoid(-cutoff)``), clipped to the image, so the cost
-grows with the covered pixels (times the depth complexity), not with pixels x faces; the
-coverage is evaluated in chunks of at most ``chunk`` fragments. Back faces (normal pointing away
-from the camera) are dropped by default: for closed meshes the front faces alone cover the
-silhouette and occlude everything behind them.
+Culling. Each outline edge enumerates only the pixel centres of its bounding box padded by
+``cutoff * sigma`` (beyond it ``c < sigmoid(-cutoff)`` outside, and ``c = 1`` inside), each
+triangle only those of its unpadded box, all clipped to the image, so the cost grows with the
+covered pixels and the outline length (times ``(cutoff * sigma)^2`` per edge), not with
+pixels x faces; distances are evaluated in chunks of at most ``chunk`` fragments. Back faces are
+dropped from the inside test by default (``cull_backfaces``; for closed meshes the front faces
+cover the silhouette); ``brute_force=True`` evaluates every (pixel, edge/face) pair instead, as
+a reference.
 
 Coarse raster. ``raster_scale = s < 1`` samples a grid of ``ceil(s W) x ceil(s H)`` cell
 centres (cells of ``1/s`` pixels) with ``sigma`` in full-resolution pixels; areas are reported
-in full-resolution pixels (``1/s^2`` per cell).
+in full-resolution pixels (``1/s^2`` per cell). Keep ``sigma_px`` near ``0.5 / s`` or above:
+a sigmoid much narrower than a cell aliases.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -70,14 +74,14 @@ class RasterSettings:
         gamma: depth temperature (metres) of the soft depth order; 0 sorts hard.
         raster_scale: sampling density (1: every pixel centre; 0.5: one sample per 2x2 pixels).
         cutoff: bounding boxes are padded by ``cutoff * sigma_px``.
-        cull_backfaces: drop triangles facing away from the camera.
+        cull_backfaces: drop triangles facing away from the camera from the inside test.
         chunk: most fragments whose coverage is evaluated at once.
     """
 
     sigma_px: float = 0.5
     gamma: float = 0.0
     raster_scale: float = 1.0
-    cutoff: float = 8.0
+    cutoff: float = 6.0
     cull_backfaces: bool = True
     chunk: int = 1 << 21
 
@@ -226,9 +230,10 @@ def _edge_topology(faces: torch.Tensor, face_part: torch.Tensor):
     """Unique edges (E, 2), each face's edges (F, 3) and each edge's part (E,)."""
     e = torch.stack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]], 1)  # (F, 3, 2)
     e = torch.sort(e, dim=-1).values
-    keyed = torch.cat([face_part[:, None, None].expand(-1, 3, 1), e], -1).reshape(-1, 3)
-    uniq, inv = torch.unique(keyed, dim=0, return_inverse=True)
-    return uniq[:, 1:], inv.reshape(-1, 3), uniq[:, 0]
+    V = int(faces.max()) + 1 if faces.numel() else 1
+    key = (face_part[:, None] * V + e[..., 0]) * V + e[..., 1]  # (F, 3) one int64 per (part, edge)
+    uniq, inv = torch.unique(key.reshape(-1), return_inverse=True)
+    return torch.stack([(uniq // V) % V, uniq % V], -1), inv.reshape(-1, 3), uniq // (V * V)
 
 
 def _seg_dist2_t(p, a, b, eps: float):
@@ -269,7 +274,7 @@ def _camera_inputs(cameras, size, C, like):
 def soft_visibility(
     verts_cam: torch.Tensor,
     faces: torch.Tensor,
-    face_part: torch.Tensor,
+    face_part: torch.Tensor | None,
     cameras,
     *,
     size=None,
@@ -277,7 +282,7 @@ def soft_visibility(
     sigma_px: float = 0.5,
     gamma: float = 0.0,
     raster_scale: float = 1.0,
-    cutoff: float = 8.0,
+    cutoff: float = 6.0,
     cull_backfaces: bool = True,
     chunk: int = 1 << 21,
     brute_force: bool = False,
@@ -285,9 +290,11 @@ def soft_visibility(
     """Soft-rasterise triangle meshes in every camera; per part unoccluded and visible areas.
 
     Args:
-        verts_cam: (B, C, V, 3) vertices in each camera's (OpenCV) frame.
-        faces: (F, 3) vertex indices (counter-clockwise seen from outside when culling back faces).
-        face_part: (F,) part index of each face, in ``[0, n_parts)``.
+        verts_cam: (B, C, V, 3) vertices in each camera's (OpenCV) frame, or a list of P per-part
+            (B, C, V_p, 3) tensors.
+        faces: (F, 3) vertex indices (counter-clockwise seen from outside when culling back faces),
+            or a list of P per-part (F_p, 3) index tensors into the part's own vertices.
+        face_part: (F,) part index of each face, in ``[0, n_parts)``; ``None`` with per-part lists.
         cameras: a :class:`~torchtrack.camera.Cameras` rig of C cameras (distortion included), or
             intrinsics ``K: (C, 3, 3)`` with ``size``.
         size: ``(width, height)`` or (C, 2), only with ``K``.
@@ -306,6 +313,17 @@ def soft_visibility(
         >>> round(float(r.index), 6)
         1.0
     """
+    if isinstance(verts_cam, (list, tuple)):  # per-part lists: (B, C, V_p, 3) and (F_p, 3)
+        if not isinstance(faces, (list, tuple)) or len(faces) != len(verts_cam):
+            raise ValueError("per-part verts_cam needs a list of per-part faces of the same length")
+        offsets = [0]
+        for v in verts_cam[:-1]:
+            offsets.append(offsets[-1] + v.shape[-2])
+        dev0 = verts_cam[0].device
+        face_part = torch.cat([torch.full((len(f),), p, device=dev0) for p, f in enumerate(faces)])
+        faces = torch.cat([torch.as_tensor(f, device=dev0).long() + o for f, o in zip(faces, offsets)])
+        n_parts = len(verts_cam) if n_parts is None else n_parts
+        verts_cam = torch.cat(list(verts_cam), dim=-2)
     if not torch.is_tensor(verts_cam) or not verts_cam.is_floating_point() or verts_cam.dim() != 4:
         raise ValueError(f"verts_cam must be a floating (B, C, V, 3) tensor, got {getattr(verts_cam, 'shape', None)}")
     if sigma_px <= 0 or not (0 < raster_scale <= 1) or gamma < 0:
@@ -314,7 +332,15 @@ def soft_visibility(
     B, C, V, _ = verts_cam.shape
     faces = torch.as_tensor(faces, device=dev).long().reshape(-1, 3)
     face_part = torch.as_tensor(face_part, device=dev).long().reshape(-1)
-    P = int(face_part.max()) + 1 if n_parts is None else int(n_parts)
+    if face_part.shape[0] != faces.shape[0]:
+        raise ValueError(f"face_part must have shape ({faces.shape[0]},), got {tuple(face_part.shape)}")
+    if n_parts is None:
+        n_parts = int(face_part.max()) + 1 if face_part.numel() else 0
+    P = int(n_parts)
+    if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= V):
+        raise ValueError(f"faces index vertices outside [0, {V})")
+    if face_part.numel() and (int(face_part.min()) < 0 or int(face_part.max()) >= P):
+        raise ValueError(f"face_part must lie in [0, {P})")
     sizes, project = _camera_inputs(cameras, size, C, verts_cam)
     eps = float(torch.finfo(dt).eps)
 
@@ -357,10 +383,8 @@ def soft_visibility(
         fid, p = fid[ins], p[ins]
     f_bc, f_face = fb[fid], ff[fid]
     tri_g = uv_f[f_bc[:, None], faces[f_face]]
-    f_z = _fragment_depth(p, tri_g, z_v[f_bc[:, None], faces[f_face]]) if gamma > 0 else None
-    if f_z is None:
-        with torch.no_grad():
-            f_z = _fragment_depth(p, tri_g, z_v[f_bc[:, None], faces[f_face]])
+    with contextlib.nullcontext() if gamma > 0 else torch.no_grad():
+        f_z = _fragment_depth(p, tri_g, z_v[f_bc[:, None], faces[f_face]])
     f_pix = (f_bc * Hmax + p[:, 1].long()) * Wmax + p[:, 0].long()
     f_key_part = face_part[f_face]
 
@@ -377,7 +401,7 @@ def soft_visibility(
         d2, t = _seg_dist2_t(q, sab[:, 0], sab[:, 1], eps)
         dists.append(d2.clamp_min(eps * eps).sqrt())
         za, zb = z_v[eb[g, None], edges[ee[g]]].unbind(-1)
-        with torch.enable_grad() if gamma > 0 else torch.no_grad():
+        with contextlib.nullcontext() if gamma > 0 else torch.no_grad():
             ezs.append(1.0 / ((1.0 - t) / za + t / zb).clamp_min(eps))
     e_d = torch.cat(dists) if dists else uv.new_zeros(0)
     e_z = torch.cat(ezs) if ezs else uv.new_zeros(0)
@@ -393,7 +417,9 @@ def soft_visibility(
     e_key = inv[f_pix.numel() :] * P + e_part
     inside = torch.zeros(U * P, dtype=torch.bool, device=dev)
     inside[f_key] = True
-    dmin = uv.new_full((U * P,), pad).scatter_reduce(0, e_key, e_d, reduce="amin", include_self=not brute_force)
+    dmin = uv.new_full((U * P,), 1e4 * sig).scatter_reduce(  # deep inside: c = 1
+        0, e_key, e_d, reduce="amin", include_self=not brute_force
+    )
     present = torch.zeros(U * P, dtype=torch.bool, device=dev)
     present[e_key] = True
     present |= inside
@@ -402,9 +428,11 @@ def soft_visibility(
     c = torch.where(present, c, torch.zeros_like(c)).reshape(U, P)
     zall = torch.cat([f_z, e_z])
     zfill = (float(zall.detach().max()) + 1.0) if zall.numel() else 1.0
-    zp = uv.new_full((U * P,), zfill).scatter_reduce(
-        0, torch.cat([f_key, e_key]), zall, reduce="amin", include_self=True
-    ).reshape(U, P)
+    zp = (
+        uv.new_full((U * P,), zfill)
+        .scatter_reduce(0, torch.cat([f_key, e_key]), zall, reduce="amin", include_self=True)
+        .reshape(U, P)
+    )
     l1m = torch.log((1.0 - c).clamp_min(eps))  # log(1 - c_p)
     if gamma == 0:
         with torch.no_grad():
