@@ -49,6 +49,8 @@ class FilterSettings:
         init_qdot_std: initial standard deviation of q_dot, rad/s.
         gate_chi2: Mahalanobis gate for one measurement (chi-square, 1 degree of freedom).
         lost_nis: a frame is *lost* when the mean normalised innovation squared of its matches exceeds this.
+        lost_support: ... or when less than this fraction of a part's visible surface nodes projects inside
+            the observed silhouettes.
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
@@ -59,6 +61,7 @@ class FilterSettings:
     init_qdot_std: float = field(default=0.5, metadata=_range(0.0, 100.0, lo_open=True))
     gate_chi2: float = field(default=16.0, metadata=_range(0.0, 1e6, lo_open=True))
     lost_nis: float = field(default=50.0, metadata=_range(0.0, 1e9, lo_open=True))
+    lost_support: float = field(default=0.6, metadata=_range(0.0, 1.0))
 
 
 @dataclass(frozen=True)

@@ -50,8 +50,9 @@ class FrameReport:
         q: (B, D) estimate after the update.
         q_std: (B, D) posterior standard deviations.
         status: per batch element: ``"tracked"``, ``"predicted"`` (no usable image evidence: missing
-            frames, empty silhouettes, subject out of view) or ``"lost"`` (innovation far beyond its
-            covariance: the update is refused and the state is predicted through).
+            frames, empty silhouettes, subject out of view) or ``"lost"``: the innovation is far beyond
+            its covariance (the update is refused and the state predicted through), or a part's model
+            has left the observed silhouettes (the update is kept; the estimate is unreliable).
         notes: per batch element, per-camera remarks (missing frame, empty silhouette...).
         camera_mask: (B, C, P) the cameras each part selected.
         part_visibility: (B, C, P) visibility indices.
@@ -143,6 +144,7 @@ class Tracker:
 
         B, C = len(images), len(images[0])
         rows, notes = [], []
+        self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
         roi = appearance.roi.cpu().numpy()
         for b in range(B):
             row, note = [], []
@@ -167,6 +169,7 @@ class Tracker:
                     row.append(None)
                     continue
                 row.append({"z": e.z, "normal": e.normals_2d, "k": e.k_z, "weight": e.weights})
+                self.last_silhouettes[(b, c)] = e.silhouette
             rows.append(row)
             notes.append(note)
         dtype, device = self.model.nodes_local.dtype, self.model.nodes_local.device
@@ -206,9 +209,32 @@ class Tracker:
             )
             r_var = var / weight.clamp_min(1e-3)
             self.last_matches = matches
+            self.last_appearance = app
             return residual, G, r_var, mask
 
         return measure
+
+    def silhouette_support(self, appearance: Appearance) -> torch.Tensor:
+        """(B, P) fraction of each part's visible nodes that project inside the observed silhouettes.
+
+        NaN where no camera sees enough of the part. A tracked part whose model leaves the
+        silhouettes has been lost, even when its remaining matches agree with each other.
+        """
+        B, C, N = appearance.visible.shape
+        P = len(self.model.part_names)
+        inside = torch.zeros(B, P, dtype=torch.float64)
+        count = torch.zeros(B, P, dtype=torch.float64)
+        part = self.model.node_part.cpu()
+        for (b, c), sil in self.last_silhouettes.items():
+            vis = appearance.visible[b, c].cpu()
+            uv = appearance.uv[b, c].detach().cpu().round().long()
+            H, W = sil.shape
+            ok = vis & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+            hit = torch.zeros(N, dtype=torch.bool)
+            hit[ok] = sil[uv[ok, 1], uv[ok, 0]]
+            inside[b] += torch.bincount(part[ok], weights=hit[ok].double(), minlength=P)
+            count[b] += torch.bincount(part[ok], minlength=P).double()
+        return torch.where(count >= 20, inside / count.clamp_min(1), torch.full_like(count, float("nan")))
 
     def state_update(self, predicted: EKFState, measure) -> UpdateResult:
         """StateUpdate: iterated EKF update with Mahalanobis gating and joint limits."""
@@ -263,11 +289,20 @@ class Tracker:
                 u = torch.where(ok.unsqueeze(-1), update.u, predicted.u)
                 P = torch.where(ok.view(B, 1, 1), update.P, predicted.P)
                 state = EKFState(u, P)
+                support = self.silhouette_support(self.last_appearance)
+                min_support = self.config.filter.lost_support
                 for b in range(B):
                     if not bool(has_obs[b]) or int(update.n_used[b]) == 0:
                         status[b] = "predicted"
                     elif bool(lost[b]):
                         status[b] = "lost"
+                        notes[b].append(f"mean NIS {float(mean_nis[b]):.1f} > {self.config.filter.lost_nis}")
+                    else:
+                        for p, name in enumerate(self.model.part_names):
+                            f = float(support[b, p])
+                            if f == f and f < min_support:  # not NaN and too low
+                                status[b] = "lost"
+                                notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
             else:
                 state = predicted
                 status = ["predicted"] * B
