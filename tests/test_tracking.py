@@ -118,3 +118,22 @@ def test_results_are_not_overwritten_by_accident(small, tmp_path):
     with pytest.raises(TorchtrackError, match="results exist"):
         track_sessions([a], [out], QUIET)
     track_sessions([a], [out], QUIET, overwrite=True)
+
+
+def test_a_part_off_the_silhouettes_is_marked_lost(small, tmp_path):
+    """A wrong start leaves the right arm's model outside the silhouettes: the frame is marked lost."""
+    import tomllib
+
+    import tomli_w
+
+    src, _ = small
+    s = tmp_path / "s"
+    shutil.copytree(src, s)
+    doc = tomllib.loads((s / "session.toml").read_text())
+    doc["initial"]["r_shoulder_abd"] = doc["initial"].get("r_shoulder_abd", 0.0) + 1.2  # arm raised sideways
+    (s / "session.toml").write_text(tomli_w.dumps(doc))
+    out = tmp_path / "out"
+    track_sessions([s], [out], QUIET)
+    first = _status(out)[0]
+    assert first["status"] == "lost"
+    assert any("r_" in n and "inside the silhouettes" in n for n in first["notes"])
