@@ -97,7 +97,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_eval(args: argparse.Namespace) -> int:
+def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from torchtrack.evaluate import evaluate, format_evaluation
@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session", help="session folder with ground_truth/")
     p.add_argument("results", help="result folder written by 'torchtrack track'")
     p.add_argument("--json", help="where to write the JSON (default RESULTS/eval.json)")
-    p.set_defaults(func=_cmd_eval)
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("demo", help="render, track and evaluate the paper's groove experiment")
     p.add_argument("--workdir", default="torchtrack-demo", help="folder for the session, results and figure")

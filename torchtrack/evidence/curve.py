@@ -194,7 +194,7 @@ class ClosedCurve:
         """Number of control points."""
         return int(self.ctrl.shape[0])
 
-    def _eval(self, s: torch.Tensor, order: int) -> torch.Tensor:
+    def _value(self, s: torch.Tensor, order: int) -> torch.Tensor:
         idx, w = bspline_basis(s.to(self.ctrl), self.n_ctrl, order)
         return (w.unsqueeze(-1) * self.ctrl[idx]).sum(-2)
 
@@ -225,7 +225,7 @@ class ClosedCurve:
         with torch.no_grad():
             m = self.n_ctrl * per_span
             s = torch.arange(m + 1, dtype=self.ctrl.dtype, device=self.ctrl.device) / m
-            z = self._eval(s, 0)
+            z = self._value(s, 0)
             seg = (z[1:] - z[:-1]).norm(dim=-1)
             cum = torch.cat((seg.new_zeros(1), seg.cumsum(0)))
         return s, cum
