@@ -132,14 +132,18 @@ class SelectionSettings:
     """SelectCameras.
 
     Attributes:
-        method: ``"visible"`` uses every camera in which a part is visible; ``"all"`` every camera.
+        method: ``"visible"`` uses the cameras in which a part is visible (coarse node-count visibility);
+            ``"active"`` the paper's ordering: soft-rasteriser visibility, then observability of the
+            predicted motion; ``"all"`` every camera.
         min_visibility: a part is visible from a camera when its visibility index is at least this.
         max_cameras: at most this many cameras per part (m in the paper).
+        raster_scale: sampling density of the soft rasteriser for ``"active"`` (1 = every pixel).
     """
 
-    method: str = field(default="visible", metadata=_range(choices=("visible", "all")))
+    method: str = field(default="visible", metadata=_range(choices=("visible", "active", "all")))
     min_visibility: float = field(default=0.2, metadata=_range(0.0, 1.0))
     max_cameras: int = field(default=8, metadata=_range(1, 1000))
+    raster_scale: float = field(default=0.25, metadata=_range(0.01, 1.0))
 
 
 @dataclass(frozen=True)

@@ -162,8 +162,17 @@ def track_sessions(
                 totals[key] = totals.get(key, 0.0) + v
             if logger is not None:
                 logger.log(rep)
+            mask = rep.camera_mask.cpu()
+            selected = [
+                {
+                    part: [c for j, c in enumerate(cameras.names) if mask[b, j, p]]
+                    for p, part in enumerate(model.part_names)
+                }
+                for b in range(len(sessions))
+            ]
             reports.append(
-                {"frame": rep.frame, "q": rep.q.detach().cpu().double(), "status": rep.status, "notes": rep.notes}
+                {"frame": rep.frame, "q": rep.q.detach().cpu().double(), "status": rep.status, "notes": rep.notes,
+                 "selected": selected}
             )
             bar.update(1)
     finally:
@@ -183,7 +192,7 @@ def track_sessions(
         with torch.no_grad():
             poses = model.to(dtype=torch.float64, device="cpu").link_poses(q, root.double().cpu())
         status = [
-            {"frame": int(r["frame"]), "status": r["status"][b], "notes": r["notes"][b]}
+            {"frame": int(r["frame"]), "status": r["status"][b], "notes": r["notes"][b], "cameras": r["selected"][b]}
             for r in reports
             if r["frame"] < s.n_frames
         ]

@@ -5,7 +5,8 @@ Tags, per part ``p`` and camera ``c``:
 * ``force/<p>/<c>/mean_px`` and histogram ``force/<p>/<c>/magnitude_px``: |f_im| of the matched points;
 * ``force/<p>/<c>/count``: number of contour points applying forces;
 * ``force3d/<p>/<c>/mean``: |f_3D| = |n - k_z|;
-* ``selection/<p>/<c>``: 1 when the part took forces from the camera; ``visibility/<p>/<c>``;
+* ``selection/<p>/<c>``: 1 when the part took forces from the camera; ``visibility/<p>/<c>`` and
+  ``observability/<p>/<c>`` (active selection);
 * ``filter/innovation_norm`` (Mahalanobis distance), ``filter/mean_nis``, ``filter/cov_trace_q``,
   ``filter/used``, ``filter/gated``.
 """
@@ -51,6 +52,8 @@ class RunLogger:
                 for p, part in enumerate(self.parts):
                     w.add_scalar(f"selection/{part}/{cam}", float(report.camera_mask[b, c, p]), k)
                     w.add_scalar(f"visibility/{part}/{cam}", float(report.part_visibility[b, c, p]), k)
+                    if report.observability is not None:
+                        w.add_scalar(f"observability/{part}/{cam}", float(report.observability[b, c, p]), k)
                 if m is None:
                     continue
                 valid = m.valid[b, c]

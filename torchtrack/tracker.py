@@ -32,7 +32,7 @@ from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appeara
 from torchtrack.config import TrackerConfig
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
 from torchtrack.matching import ContourObservations, Matches, contour_measurements, match_points
-from torchtrack.selection import select_cameras
+from torchtrack.selection import motion_observability, select_cameras
 
 __all__ = ["FrameReport", "Tracker", "FrameSource"]
 
@@ -56,6 +56,7 @@ class FrameReport:
         notes: per batch element, per-camera remarks (missing frame, empty silhouette...).
         camera_mask: (B, C, P) the cameras each part selected.
         part_visibility: (B, C, P) visibility indices.
+        observability: (B, C, P) observability indices of the predicted motion (``"active"`` selection).
         matches: the matches of the final iteration (None when no update ran).
         update: the filter's update result (None when no update ran).
         node_part: (N,) part of every node (to group forces by part).
@@ -74,6 +75,7 @@ class FrameReport:
     node_part: torch.Tensor
     timings: dict[str, float] = field(default_factory=dict)
     mean_nis: torch.Tensor | None = None
+    observability: torch.Tensor | None = None
 
 
 class Tracker:
@@ -119,6 +121,10 @@ class Tracker:
         ]
         self.K = self.cameras.K.to(device="cpu", dtype=torch.float32)  # image evidence runs on the CPU
         self.evidence_config = ev.evidence_config()
+        self.last_matches: Matches | None = None
+        self.last_appearance: Appearance | None = None  # at the last updated state (the "current" contour)
+        self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
+        self._raster_meshes = None
 
     # -- the paper's procedures ------------------------------------------------------------------
     def predict(self, state: EKFState) -> EKFState:
@@ -134,9 +140,28 @@ class Tracker:
             occlusion_tol=m.occlusion_tol_m, roi_margin_px=self.config.evidence.roi_margin_px, reuse=reuse,
         )
 
-    def select_cameras(self, appearance: Appearance) -> torch.Tensor:
-        """SelectCameras: (B, C, P) cameras each part takes forces from."""
-        return select_cameras(appearance, self.config.selection)
+    def select_cameras(self, appearance: Appearance, q: torch.Tensor):
+        """SelectCameras: (B, C, P) cameras each part takes forces from, with the indices behind it.
+
+        Returns:
+            mask (B, C, P), visibility (B, C, P) and observability (B, C, P) or None.
+        """
+        sel = self.config.selection
+        if sel.method != "active":
+            return select_cameras(appearance, sel), appearance.part_visibility, None
+        from torchtrack.raster import RasterSettings, model_visibility, part_meshes_tensors
+
+        if self._raster_meshes is None:
+            self._raster_meshes = part_meshes_tensors(self.model, 1000)
+        with torch.no_grad():
+            vi = model_visibility(
+                self.model, self.cameras, q, self.root, meshes=self._raster_meshes,
+                settings=RasterSettings(sigma_px=max(0.5, 0.5 / sel.raster_scale), raster_scale=sel.raster_scale),
+            ).index.to(q.dtype)
+        oi = None
+        if self.last_appearance is not None and self.last_appearance.uv.shape[0] == q.shape[0]:
+            oi = motion_observability(self.last_appearance, appearance, self.model.node_part, vi.shape[-1])
+        return select_cameras(appearance, sel, visibility=vi, observability=oi), vi, oi
 
     def observe(self, images, appearance: Appearance) -> tuple[ContourObservations, list[list[str]]]:
         """Image evidence in every camera: silhouettes, occluding contours, Fit2DDeformableModel, k_z."""
@@ -144,7 +169,7 @@ class Tracker:
 
         B, C = len(images), len(images[0])
         rows, notes = [], []
-        self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
+        self.last_silhouettes = {}
         roi = appearance.roi.cpu().numpy()
         for b in range(B):
             row, note = [], []
@@ -266,7 +291,7 @@ class Tracker:
             t["synthesize"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()
-            camera_mask = self.select_cameras(appearance)
+            camera_mask, visibility, observability = self.select_cameras(appearance, predicted.q)
             t["select"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()
@@ -310,7 +335,7 @@ class Tracker:
             q_std = state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt()
             yield FrameReport(
                 frame=k, q=state.q.clone(), q_std=q_std, status=status, notes=notes,
-                camera_mask=camera_mask, part_visibility=appearance.part_visibility,
+                camera_mask=camera_mask, part_visibility=visibility, observability=observability,
                 matches=self.last_matches, update=update, node_part=self.model.node_part,
                 timings=t, mean_nis=mean_nis,
             )
