@@ -100,10 +100,20 @@ def _splat_depth(cell_idx: torch.Tensor, depth: torch.Tensor, part: torch.Tensor
     flat = part.view(1, 1, M) * (h * w) + cell_idx
     buf = depth.new_full((B, C, n_parts * h * w), float("inf"))
     buf = buf.scatter_reduce(2, flat.expand(B, C, M), depth, reduce="amin", include_self=True)
-    raw = buf.view(B * C, n_parts, h, w)
-    # close the holes between splatted samples: a 3x3 minimum filter
-    closed = -F.max_pool2d(-raw, kernel_size=3, stride=1, padding=1)
-    return closed.view(B, C, n_parts, h, w), raw.view(B, C, n_parts, h, w)
+    raw = buf.view(B, C, n_parts, h, w)
+    return _min_filter3(raw), raw
+
+
+def _min_filter3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 minimum filter over the last two dims (inf outside), separable: closes splatting holes.
+
+    An order of magnitude faster on the CPU than ``-max_pool2d(-x)`` on these inf-filled buffers.
+    """
+    h, w = x.shape[-2:]
+    p = F.pad(x.flatten(0, -3), (1, 1, 1, 1), value=float("inf"))
+    r = torch.minimum(torch.minimum(p[..., :, 0:w], p[..., :, 1 : w + 1]), p[..., :, 2 : w + 2])
+    out = torch.minimum(torch.minimum(r[..., 0:h, :], r[..., 1 : h + 1, :]), r[..., 2 : h + 2, :])
+    return out.view(x.shape)
 
 
 def synthesize_appearance(
@@ -184,19 +194,21 @@ def synthesize_appearance(
 
     node_part = model.node_part
 
-    def other_part_depth(idx, part, buf):
+    def nearest_two(buf):
+        """Per cell: depth and part of the nearest part, and the depth of the second nearest."""
+        d0, p0 = buf.min(dim=2)
+        d1 = buf.scatter(2, p0.unsqueeze(2), float("inf")).min(dim=2).values if P > 1 else torch.full_like(d0, inf)
+        return d0, p0, d1
+
+    def other_part_depth(idx, part, two):
         """Depth of the nearest part other than ``part`` in cells ``idx``. idx: (B, C, N)."""
-        two = torch.topk(buf, k=min(2, P), dim=2, largest=False)  # nearest two parts per cell
-        best_d, best_p = two.values, two.indices  # (B, C, k, cells)
-        d0 = torch.gather(best_d[:, :, 0], 2, idx)
-        p0 = torch.gather(best_p[:, :, 0], 2, idx)
-        if best_d.shape[2] == 1:
-            return torch.where(p0 == part, torch.full_like(d0, float("inf")), d0)
-        d1 = torch.gather(best_d[:, :, 1], 2, idx)
-        return torch.where(p0 == part, d1, d0)
+        d0, p0, d1 = two
+        g = lambda t: torch.gather(t, 2, idx)  # noqa: E731
+        return torch.where(g(p0) == part, g(d1), g(d0))
 
     node_idx, node_ok = cells(uv)
-    other = other_part_depth(node_idx, node_part.view(1, 1, N), zbuf)
+    inf = float("inf")
+    other = other_part_depth(node_idx, node_part.view(1, 1, N), nearest_two(zbuf))
     hidden = other < depth - occlusion_tol
     visible = inside & node_ok & ~hidden
 
@@ -205,7 +217,7 @@ def synthesize_appearance(
     n2d = n_cam[..., :2]
     n2d = n2d / n2d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
-    probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N), zraw)
+    probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N), nearest_two(zraw))
     covered_outside = probe_ok & torch.isfinite(probe_other)
     contour = visible & on_rim & ~covered_outside
 

@@ -66,9 +66,13 @@ def _check_compatible(sessions) -> None:
 
 
 def _frame_source(sessions, cameras):
+    """``source(k) -> images[b][c]`` (or a reason string); frame k+1 is decoded in the background
+    while frame k is being tracked (decoding releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from torchtrack.io import FrameError
 
-    def source(k: int):
+    def load(k: int):
         out = []
         for s in sessions:
             row = []
@@ -86,6 +90,17 @@ def _frame_source(sessions, cameras):
             out.append(row)
         return out
 
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frames")
+    pending: dict[int, object] = {}
+
+    def source(k: int):
+        fut = pending.pop(k, None)
+        images = fut.result() if fut is not None else load(k)
+        pending.clear()
+        pending[k + 1] = pool.submit(load, k + 1)
+        return images
+
+    source.close = lambda: pool.shutdown(wait=True, cancel_futures=True)  # type: ignore[attr-defined]
     return source
 
 
@@ -156,8 +171,9 @@ def track_sessions(
     totals: dict[str, float] = {}
     t_run = time.perf_counter()
     bar = tqdm(total=end - start, desc="tracking", unit="frame", disable=not config.output.progress)
+    source = _frame_source(sessions, cameras)
     try:
-        for rep in tracker.motion_estimation(start, end, u0, P0, _frame_source(sessions, cameras)):
+        for rep in tracker.motion_estimation(start, end, u0, P0, source):
             for key, v in rep.timings.items():
                 totals[key] = totals.get(key, 0.0) + v
             if logger is not None:
@@ -176,6 +192,7 @@ def track_sessions(
             )
             bar.update(1)
     finally:
+        source.close()
         bar.close()
         if logger is not None:
             logger.close()
