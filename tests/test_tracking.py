@@ -137,3 +137,28 @@ def test_a_part_off_the_silhouettes_is_marked_lost(small, tmp_path):
     first = _status(out)[0]
     assert first["status"] == "lost"
     assert any("r_" in n and "inside the silhouettes" in n for n in first["notes"])
+
+
+def test_innovation_beyond_its_covariance_is_lost(small, tmp_path):
+    """With a gate no match can pass, every update is refused and every frame is marked lost."""
+    a, _ = small
+    out = tmp_path / "out"
+    track_sessions([a], [out], QUIET.replace(filter={"gate_chi2": 1e-12}))
+    st = _status(out)
+    assert all(f["status"] == "lost" and "every match gated" in f["notes"][-1] for f in st)
+
+
+def test_bad_run_requests_fail_before_any_work(small, tmp_path):
+    from torchtrack.errors import TorchtrackError
+
+    a, b = small
+    with pytest.raises(TorchtrackError, match="same result folder"):
+        track_sessions([a, b], [tmp_path / "x", tmp_path / "x"], QUIET)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(TorchtrackError, match="is a file"):
+        track_sessions([a], [tmp_path / "file"], QUIET)
+    with pytest.raises(TorchtrackError, match="device"):
+        track_sessions([a], [tmp_path / "y"], QUIET, device="nonsense")
+    with pytest.raises(TorchtrackError, match="outside"):
+        track_sessions([a], [tmp_path / "z"], QUIET, frames=(3, 99))
+    assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()

@@ -93,14 +93,16 @@ def evaluate(session_dir: str | Path, results_dir: str | Path, frames: np.ndarra
     joints = []
     if (gt_dir / "joints.csv").is_file():
         gt_j, est_j = read_joints_csv(gt_dir / "joints.csv"), read_joints_csv(results_dir / "joints.csv")
-        gi = np.searchsorted(np.asarray(gt_j.frames), common)
-        ei = np.searchsorted(np.asarray(est_j.frames), common)
+        common_j = np.intersect1d(np.intersect1d(common, np.asarray(gt_j.frames)), np.asarray(est_j.frames))
+        gi = np.searchsorted(np.asarray(gt_j.frames), common_j)
+        ei = np.searchsorted(np.asarray(est_j.frames), common_j)
         for name in est_j.names:
             if name not in gt_j.names:
                 continue
             a = np.asarray(gt_j.q)[gi, list(gt_j.names).index(name)]
             b = np.asarray(est_j.q)[ei, list(est_j.names).index(name)]
-            joints.append(JointError(name, *_stats(np.degrees(np.abs(a - b)))))
+            d = np.angle(np.exp(1j * (a - b)))  # wrapped: continuous joints near +-pi
+            joints.append(JointError(name, *_stats(np.degrees(np.abs(d)))))
     return Evaluation(str(session_dir), str(results_dir), int(len(common)), links, joints)
 
 

@@ -25,7 +25,8 @@ class ContourObservations:
     """Occluding-contour samples of every camera, padded to S points per camera.
 
     Attributes:
-        z: (B, C, S, 2) contour points, pixels (undistorted pixel coordinates of the camera's K).
+        z: (B, C, S, 2) contour points in image pixels (as measured, distortion included, like the
+            projected nodes).
         normal: (B, C, S, 2) outward unit normals of the image contour.
         k: (B, C, S, 3) contour-plane unit normals k_z in the camera frame, pointing outwards.
         weight: (B, C, S) confidence in (0, 1].

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import platform
+import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,12 +37,15 @@ def package_versions() -> dict[str, str]:
 
 
 def _model_key(session) -> str:
-    h = hashlib.sha256()
-    model_dir = Path(session.urdf_path).parent
-    for p in sorted(model_dir.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(model_dir)).encode())
-            h.update(p.read_bytes())
+    """A digest of the subject model: the URDF and the mesh files it references."""
+    from torchtrack.model.urdf import MeshGeometry
+
+    h = hashlib.sha256(Path(session.urdf_path).read_bytes())
+    meshes = {v.geometry.filename: v.geometry.path for link in session.urdf.links for v in link.visuals
+              if isinstance(v.geometry, MeshGeometry)}
+    for name in sorted(meshes):  # as the URDF names them: the same model in two sessions hashes alike
+        h.update(name.encode())
+        h.update(Path(meshes[name]).read_bytes())
     return h.hexdigest()
 
 
@@ -134,15 +138,28 @@ def track_sessions(
     from tqdm.auto import tqdm
 
     from torchtrack.io import open_session, write_results
+    from torchtrack.io.results import atomic_write_text
     from torchtrack.tblog import RunLogger
     from torchtrack.tracker import Tracker, initial_state
 
     if len(session_dirs) != len(out_dirs) or not session_dirs:
         raise ValueError("give one output folder per session")
     out_dirs = [Path(o) for o in out_dirs]
+    resolved = [o.resolve() for o in out_dirs]
+    if len(set(resolved)) != len(resolved):
+        dup = next(o for o in resolved if resolved.count(o) > 1)
+        raise TorchtrackError(dup, "two sessions would write the same result folder (same folder name?)")
     for o in out_dirs:
+        if o.exists() and not o.is_dir():
+            raise TorchtrackError(o, "the result folder is a file")
         if (o / "run.json").exists() and not overwrite:
             raise TorchtrackError(o, "results exist; pass --overwrite to replace them")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise TorchtrackError(None, f"unknown device {device!r}: {exc}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise TorchtrackError(None, f"device {device!r} asked for, but CUDA is not available here")
     allow = config.model.allow_outside_meshes
     sessions = [open_session(p, allow_outside_meshes=allow) for p in session_dirs]
     _check_compatible(sessions)
@@ -151,6 +168,9 @@ def track_sessions(
     start, end = (0, n_frames) if frames is None else frames
     if not (0 <= start < end <= n_frames):
         raise TorchtrackError(first.root, f"frame range {start}..{end} is outside 0..{n_frames}")
+    for s in sessions:
+        if start >= s.n_frames:
+            raise TorchtrackError(s.root, f"frame range starts at {start}, past the session's {s.n_frames} frames")
 
     t_setup = time.perf_counter()
     model = first.load_model(node_budget=config.model.node_budget, dtype=dtype, device=device)
@@ -164,6 +184,8 @@ def track_sessions(
     u0, P0 = initial_state(model, q0, config)
     for o in out_dirs:
         o.mkdir(parents=True, exist_ok=True)
+        if overwrite and (o / "tb").is_dir():
+            shutil.rmtree(o / "tb")  # no mix of old and new TensorBoard runs
     logger = RunLogger(out_dirs, model.part_names, list(cameras.names)) if config.output.tensorboard else None
     setup_s = time.perf_counter() - t_setup
 
@@ -201,6 +223,7 @@ def track_sessions(
     frames_arr = np.array([r["frame"] for r in reports])
     q_all = torch.stack([r["q"] for r in reports], 1)  # (B, T, D)
     infos = []
+    failures: list[str] = []
     cfg_dict = config_to_dict(config)
     for b, (s, o) in enumerate(zip(sessions, out_dirs)):
         keep = frames_arr < s.n_frames
@@ -232,10 +255,18 @@ def track_sessions(
             "frame_counts": counts,
             "frames": status,
         }
-        (o / "config.toml").write_text(tomli_w.dumps(cfg_dict), encoding="utf-8")
-        write_results(
-            o, joint_names=model.joint_names, frames=fr, times=fr / s.fps, q=q.numpy(),
-            link_names=model.link_names, link_poses=poses.numpy(), run_info=info, overwrite=overwrite,
-        )
+        try:
+            if not np.isfinite(q.numpy()).all():
+                raise TorchtrackError(o, "the estimate is not finite; nothing written")
+            atomic_write_text(o / "config.toml", tomli_w.dumps(cfg_dict))
+            write_results(
+                o, joint_names=model.joint_names, frames=fr, times=fr / s.fps, q=q.numpy(),
+                link_names=model.link_names, link_poses=poses.numpy(), run_info=info, overwrite=overwrite,
+            )
+        except TorchtrackError as exc:  # one bad session does not cost the others their results
+            failures.append(str(exc))
+            continue
         infos.append(info)
+    if failures:
+        raise TorchtrackError(None, "; ".join(failures))
     return infos

@@ -39,6 +39,9 @@ class RunLogger:
     def log(self, report) -> None:
         k = report.frame
         m = report.matches
+        mask = report.camera_mask.detach().cpu()
+        vis = report.part_visibility.detach().cpu()
+        obs = None if report.observability is None else report.observability.detach().cpu()
         for b, w in enumerate(self.writers):
             if report.update is not None:
                 up = report.update
@@ -50,10 +53,10 @@ class RunLogger:
             w.add_scalar("filter/cov_trace_q", float((report.q_std[b] ** 2).sum()), k)
             for c, cam in enumerate(self.cams):
                 for p, part in enumerate(self.parts):
-                    w.add_scalar(f"selection/{part}/{cam}", float(report.camera_mask[b, c, p]), k)
-                    w.add_scalar(f"visibility/{part}/{cam}", float(report.part_visibility[b, c, p]), k)
-                    if report.observability is not None:
-                        w.add_scalar(f"observability/{part}/{cam}", float(report.observability[b, c, p]), k)
+                    w.add_scalar(f"selection/{part}/{cam}", float(mask[b, c, p]), k)
+                    w.add_scalar(f"visibility/{part}/{cam}", float(vis[b, c, p]), k)
+                    if obs is not None:
+                        w.add_scalar(f"observability/{part}/{cam}", float(obs[b, c, p]), k)
                 if m is None:
                     continue
                 valid = m.valid[b, c]

@@ -234,7 +234,6 @@ class Tracker:
             )
             r_var = var / weight.clamp_min(1e-3)
             self.last_matches = matches
-            self.last_appearance = app
             return residual, G, r_var, mask
 
         return measure
@@ -307,21 +306,26 @@ class Tracker:
             mean_nis = None
             if bool(has_obs.any()):
                 update = self.state_update(predicted, self.match_and_measure(obs, camera_mask, appearance))
-                n_used = update.n_used.clamp_min(1).to(update.nis.dtype)
-                mean_nis = (update.nis * update.used).sum(1) / n_used
-                lost = mean_nis > self.config.filter.lost_nis
+                # the NIS of every valid row, gated ones included: the used rows alone never exceed the gate
+                valid = update.used | update.gated
+                mean_nis = (update.nis * valid).sum(1) / valid.sum(1).clamp_min(1).to(update.nis.dtype)
+                all_gated = (update.n_used == 0) & update.gated.any(1)
+                lost = (mean_nis > self.config.filter.lost_nis) | all_gated
                 ok = has_obs & ~lost & (update.n_used > 0)
                 u = torch.where(ok.unsqueeze(-1), update.u, predicted.u)
                 P = torch.where(ok.view(B, 1, 1), update.P, predicted.P)
                 state = EKFState(u, P)
+                # the appearance at the accepted state: silhouette support now, "current" contour next frame
+                self.last_appearance = self.synthesize_appearance(state.q, reuse=appearance)
                 support = self.silhouette_support(self.last_appearance)
                 min_support = self.config.filter.lost_support
                 for b in range(B):
-                    if not bool(has_obs[b]) or int(update.n_used[b]) == 0:
-                        status[b] = "predicted"
-                    elif bool(lost[b]):
+                    if bool(lost[b]):
                         status[b] = "lost"
-                        notes[b].append(f"mean NIS {float(mean_nis[b]):.1f} > {self.config.filter.lost_nis}")
+                        why = "every match gated" if bool(all_gated[b]) else f"mean NIS {float(mean_nis[b]):.1f}"
+                        notes[b].append(f"{why}: update refused")
+                    elif not bool(has_obs[b]) or int(update.n_used[b]) == 0:
+                        status[b] = "predicted"
                     else:
                         for p, name in enumerate(self.model.part_names):
                             f = float(support[b, p])
@@ -331,6 +335,7 @@ class Tracker:
             else:
                 state = predicted
                 status = ["predicted"] * B
+                self.last_appearance = appearance
             t["match_update"] = time.perf_counter() - t0
             q_std = state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt()
             yield FrameReport(
