@@ -162,3 +162,19 @@ def test_bad_run_requests_fail_before_any_work(small, tmp_path):
     with pytest.raises(TorchtrackError, match="outside"):
         track_sessions([a], [tmp_path / "z"], QUIET, frames=(3, 99))
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("protocol", "frames", "mean_mm", "max_mm"),
+    [("groove", 120, 6.0, 25.0), ("twoarm", 120, 6.0, 15.0)],
+)
+def test_full_protocols(protocol, frames, mean_mm, max_mm, tmp_path):
+    """The full-size sessions of the closing notes (640x480, noise 2, shape error 3 mm): no lost
+    frame, and the right fingertip within bounds a little above today's 4.6 mm means."""
+    session = synthesize(protocol, tmp_path / protocol, frames=frames, progress=False)
+    out = tmp_path / "result"
+    info = track_sessions([session], [out], QUIET)[0]
+    assert info["frame_counts"]["lost"] == 0 and info["frame_counts"]["predicted"] == 0
+    tip = evaluate(session, out).link("r_fingertip")
+    assert tip.mean_mm < mean_mm and tip.max_mm < max_mm, tip
