@@ -15,17 +15,18 @@
 :meth:`Tracker.motion_estimation` is that loop; each procedure is one method, with its
 home in a module of its own (:mod:`torchtrack.filter`, :mod:`torchtrack.appearance`,
 :mod:`torchtrack.selection`, :mod:`torchtrack.matching`, :mod:`torchtrack.evidence`).
-The batch dimension B holds sessions and hypotheses; everything runs on the device of
-the model.
+The batch dimension B holds sessions (any other batch of states, such as hypotheses,
+goes through the same code). The filter, the appearance and the matching run on the
+model's device; image evidence runs on the CPU.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appearance
@@ -278,72 +279,86 @@ class Tracker:
         known), then every following frame is predicted, matched and updated.
         """
         state = EKFState(u_start, P_start)
-        D = self.model.n_dof
         for k in range(start, end):
-            t = {}
-            t0 = time.perf_counter()
-            predicted = self.predict(state) if k > start else state
-            t["predict"] = time.perf_counter() - t0
-
-            t0 = time.perf_counter()
-            appearance = self.synthesize_appearance(predicted.q)
-            t["synthesize"] = time.perf_counter() - t0
-
-            t0 = time.perf_counter()
-            camera_mask, visibility, observability = self.select_cameras(appearance, predicted.q)
-            t["select"] = time.perf_counter() - t0
-
-            t0 = time.perf_counter()
-            obs, notes = self.observe(frames(k), appearance)
-            t["evidence"] = time.perf_counter() - t0
-
-            t0 = time.perf_counter()
-            B = predicted.u.shape[0]
-            has_obs = obs.mask.flatten(1).any(1)
-            self.last_matches = None
-            update = None
-            status = ["tracked"] * B
-            mean_nis = None
-            if bool(has_obs.any()):
-                update = self.state_update(predicted, self.match_and_measure(obs, camera_mask, appearance))
-                # the NIS of every valid row, gated ones included: the used rows alone never exceed the gate
-                valid = update.used | update.gated
-                mean_nis = (update.nis * valid).sum(1) / valid.sum(1).clamp_min(1).to(update.nis.dtype)
-                all_gated = (update.n_used == 0) & update.gated.any(1)
-                lost = (mean_nis > self.config.filter.lost_nis) | all_gated
-                ok = has_obs & ~lost & (update.n_used > 0)
-                u = torch.where(ok.unsqueeze(-1), update.u, predicted.u)
-                P = torch.where(ok.view(B, 1, 1), update.P, predicted.P)
-                state = EKFState(u, P)
-                # the appearance at the accepted state: silhouette support now, "current" contour next frame
-                self.last_appearance = self.synthesize_appearance(state.q, reuse=appearance)
-                support = self.silhouette_support(self.last_appearance)
-                min_support = self.config.filter.lost_support
-                for b in range(B):
-                    if bool(lost[b]):
-                        status[b] = "lost"
-                        why = "every match gated" if bool(all_gated[b]) else f"mean NIS {float(mean_nis[b]):.1f}"
-                        notes[b].append(f"{why}: update refused")
-                    elif not bool(has_obs[b]) or int(update.n_used[b]) == 0:
-                        status[b] = "predicted"
-                    else:
-                        for p, name in enumerate(self.model.part_names):
-                            f = float(support[b, p])
-                            if f == f and f < min_support:  # not NaN and too low
-                                status[b] = "lost"
-                                notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
-            else:
-                state = predicted
-                status = ["predicted"] * B
-                self.last_appearance = appearance
-            t["match_update"] = time.perf_counter() - t0
-            q_std = state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt()
+            clock = _Clock()
+            with clock("predict"):
+                predicted = self.predict(state) if k > start else state
+            with clock("synthesize"):
+                appearance = self.synthesize_appearance(predicted.q)
+            with clock("select"):
+                camera_mask, visibility, observability = self.select_cameras(appearance, predicted.q)
+            with clock("evidence"):
+                obs, notes = self.observe(frames(k), appearance)
+            with clock("match_update"):
+                measure = self.match_and_measure(obs, camera_mask, appearance)
+                state, update, status, mean_nis = self.accept(predicted, obs, measure, appearance, notes)
+            D = self.model.n_dof
             yield FrameReport(
-                frame=k, q=state.q.clone(), q_std=q_std, status=status, notes=notes,
-                camera_mask=camera_mask, part_visibility=visibility, observability=observability,
-                matches=self.last_matches, update=update, node_part=self.model.node_part,
-                timings=t, mean_nis=mean_nis,
+                frame=k, q=state.q.clone(), q_std=state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt(),
+                status=status, notes=notes, camera_mask=camera_mask, part_visibility=visibility,
+                observability=observability, matches=self.last_matches, update=update,
+                node_part=self.model.node_part, timings=clock.seconds, mean_nis=mean_nis,
             )
+
+    def accept(self, predicted: EKFState, obs: ContourObservations, measure, appearance: Appearance, notes):
+        """StateUpdate where there is evidence, and the verdict on every batch element.
+
+        An update is refused (the element is *lost* and predicted through) when its innovation
+        is far beyond its covariance or every match was gated; an accepted update is still
+        *lost* when a part's model has left the observed silhouettes.
+
+        Returns:
+            the new state, the update (None without evidence), the statuses and the mean NIS.
+        """
+        B = predicted.u.shape[0]
+        self.last_matches = None
+        has_obs = obs.mask.flatten(1).any(1)
+        if not bool(has_obs.any()):
+            self.last_appearance = appearance
+            return predicted, None, ["predicted"] * B, None
+        update = self.state_update(predicted, measure)
+        # the NIS of every valid row, gated ones included: the used rows alone never exceed the gate
+        valid = update.used | update.gated
+        mean_nis = (update.nis * valid).sum(1) / valid.sum(1).clamp_min(1).to(update.nis.dtype)
+        all_gated = (update.n_used == 0) & update.gated.any(1)
+        lost = (mean_nis > self.config.filter.lost_nis) | all_gated
+        ok = has_obs & ~lost & (update.n_used > 0)
+        state = EKFState(
+            torch.where(ok.unsqueeze(-1), update.u, predicted.u), torch.where(ok.view(B, 1, 1), update.P, predicted.P)
+        )
+        # the appearance at the accepted state: silhouette support now, "current" contour next frame
+        self.last_appearance = self.synthesize_appearance(state.q, reuse=appearance)
+        support = self.silhouette_support(self.last_appearance)
+        status = ["tracked"] * B
+        for b in range(B):
+            if bool(lost[b]):
+                status[b] = "lost"
+                why = "every match gated" if bool(all_gated[b]) else f"mean NIS {float(mean_nis[b]):.1f}"
+                notes[b].append(f"{why}: update refused")
+            elif not bool(has_obs[b]) or int(update.n_used[b]) == 0:
+                status[b] = "predicted"
+            else:
+                for p, name in enumerate(self.model.part_names):
+                    f = float(support[b, p])
+                    if f == f and f < self.config.filter.lost_support:  # not NaN and too low
+                        status[b] = "lost"
+                        notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
+        return state, update, status, mean_nis
+
+
+class _Clock:
+    """Seconds per named step: ``with clock("predict"): ...``; totals in ``clock.seconds``."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
 
 
 def initial_state(model, q0: torch.Tensor, config: TrackerConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -351,12 +366,3 @@ def initial_state(model, q0: torch.Tensor, config: TrackerConfig) -> tuple[torch
     f = config.filter
     s = EKFState.from_prior(q0, q_var=f.init_q_std**2, q_dot_var=f.init_qdot_std**2)
     return s.u, s.P
-
-
-def stack_reports(reports: list[FrameReport]) -> dict[str, np.ndarray]:
-    """(B, T, D) arrays of estimates from a list of reports."""
-    return {
-        "frames": np.array([r.frame for r in reports]),
-        "q": torch.stack([r.q for r in reports], 1).cpu().double().numpy(),
-        "q_std": torch.stack([r.q_std for r in reports], 1).cpu().double().numpy(),
-    }
