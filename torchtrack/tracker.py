@@ -35,7 +35,7 @@ from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, i
 from torchtrack.matching import ContourObservations, Matches, contour_measurements, match_points
 from torchtrack.selection import motion_observability, select_cameras
 
-__all__ = ["FrameReport", "Tracker", "FrameSource"]
+__all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state"]
 
 #: ``frame_source(k) -> images[b][c]``: a float tensor (H, W) in [0, 1], or a string saying why there
 #: is no image (a missing or corrupt frame).
