@@ -26,7 +26,6 @@ rig and reading it back gives bitwise identical tensors, and so does reading, wr
 from __future__ import annotations
 
 import os
-import tempfile
 from os import PathLike
 from pathlib import Path
 
@@ -34,7 +33,7 @@ import numpy as np
 import tomli_w
 import torch
 
-from torchtrack._files import read_toml
+from torchtrack._files import atomic_target, read_toml
 from torchtrack.camera.pinhole import Cameras, matrix_to_rodrigues
 from torchtrack.errors import CalibrationError
 
@@ -261,27 +260,10 @@ def save_calibration(cams: Cameras, path: str | PathLike, metadata: dict | None 
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as e:
-        raise CalibrationError(path, f"cannot write: {e.strerror or e}") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
+        with atomic_target(path, make_parents=False) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
     except OSError as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
         raise CalibrationError(path, f"cannot write: {e.strerror or e}") from None
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise

@@ -18,11 +18,11 @@ C3D stores float32: values come back to about 1e-4 mm / 1e-5 degree.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from torchtrack._files import atomic_target
 from torchtrack.errors import TorchtrackError
 from torchtrack.export.mot import joint_units
 from torchtrack.export.trc import sampling_rate, to_y_up
@@ -102,16 +102,6 @@ def write_c3d(
         c3d["parameters"]["ANALOG"]["UNITS"]["value"] = ["deg" if r else "m" for r in rotational]
         c3d["data"]["analogs"] = values.T[None].copy()  # (1 subframe, D, T)
     c3d["header"]["points"]["first_frame"] = int(links.frames[0])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".c3d", dir=path.parent)
-    os.close(fd)
-    try:
-        c3d.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_target(path, suffix=".c3d") as tmp:
+        c3d.write(str(tmp))
     return path

@@ -14,7 +14,6 @@ unpickled.
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from collections.abc import Iterable
 from fractions import Fraction
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from torchtrack._files import atomic_target
 from torchtrack.errors import SessionError
 
 __all__ = [
@@ -164,13 +164,6 @@ def read_mask_png(path: str | os.PathLike, *, size: tuple[int, int] | None = Non
     return read_png(path, size=size) >= 0.5
 
 
-def _atomic_target(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
-
-
 def write_png(path: str | os.PathLike, img: np.ndarray) -> None:
     """Write a grey image as PNG, atomically (temporary name, then rename).
 
@@ -190,13 +183,8 @@ def write_png(path: str | os.PathLike, img: np.ndarray) -> None:
         im = Image.fromarray(np.ascontiguousarray(a))  # mode I;16
     else:
         raise ValueError(f"write_png expects uint8, uint16 or bool, got {a.dtype}")
-    tmp = _atomic_target(path)
-    try:
+    with atomic_target(path) as tmp:
         im.save(tmp, format="PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _rate(fps: float) -> Fraction:
@@ -230,9 +218,8 @@ def write_video(
     import av
 
     path = Path(path)
-    tmp = _atomic_target(path.with_suffix(".mp4"))
     n = 0
-    try:
+    with atomic_target(path, suffix=".mp4") as tmp:
         with av.open(str(tmp), mode="w", format="mp4") as container:
             stream = None
             for img in frames:
@@ -264,10 +251,6 @@ def write_video(
                 raise ValueError("write_video got no frames")
             for packet in stream.encode():
                 container.mux(packet)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return n
 
 

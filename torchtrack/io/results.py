@@ -23,7 +23,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from torchtrack._files import atomic_target
 from torchtrack.errors import TorchtrackError
 
 __all__ = [
@@ -256,25 +256,14 @@ def atomic_write_text(path: str | os.PathLike, chunks: str | Iterable[str]) -> N
     ``chunks`` may be a generator: if it raises, the temporary file is removed and
     nothing appears under ``path`` (an earlier file of that name stays as it was).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            if isinstance(chunks, str):
-                f.write(chunks)
-            else:
-                for chunk in chunks:
-                    f.write(chunk)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_target(path) as tmp, open(tmp, "w", encoding="utf-8", newline="") as f:
+        if isinstance(chunks, str):
+            f.write(chunks)
+        else:
+            for chunk in chunks:
+                f.write(chunk)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _csv_lines(header: Sequence[str], rows: Iterable[Sequence[Any]], block: int = 2048) -> Iterator[str]:
