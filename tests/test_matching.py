@@ -64,6 +64,15 @@ def _exact_contour(cams: Cameras, n: int = 40):
     return uv, m, k, nc
 
 
+def _observations(uv, m, k) -> ContourObservations:
+    """One camera's exact contour samples as a batch of one."""
+    S = len(uv)
+    return ContourObservations(
+        z=uv.view(1, 1, S, 2), normal=m.view(1, 1, S, 2), k=k.view(1, 1, S, 3),
+        weight=torch.ones(1, 1, S, dtype=torch.float64), mask=torch.ones(1, 1, S, dtype=torch.bool),
+    )
+
+
 def test_contour_plane_normal_is_the_surface_normal(scene):
     model, cams = scene
     _, _, k, nc = _exact_contour(cams)
@@ -73,11 +82,7 @@ def test_contour_plane_normal_is_the_surface_normal(scene):
 def test_outline_matches_generator_nodes(scene):
     model, cams = scene
     uv, m, k, _ = _exact_contour(cams)
-    S = len(uv)
-    obs = ContourObservations(
-        z=uv.view(1, 1, S, 2), normal=m.view(1, 1, S, 2), k=k.view(1, 1, S, 3),
-        weight=torch.ones(1, 1, S, dtype=torch.float64), mask=torch.ones(1, 1, S, dtype=torch.bool),
-    )
+    obs = _observations(uv, m, k)
     q = torch.zeros(1, 1, dtype=torch.float64)
     app = synthesize_appearance(model, cams, q)
     matches = match_points(obs, app, model.node_part, model.part_epsilon, max_distance_px=10.0)
@@ -109,11 +114,7 @@ def test_measurement_jacobian_matches_finite_differences(scene):
     """G = [0, m^T H R L] is the derivative of the measured normal distance."""
     model, cams = scene
     uv, m, k, _ = _exact_contour(cams)
-    S = len(uv)
-    obs = ContourObservations(
-        z=uv.view(1, 1, S, 2), normal=m.view(1, 1, S, 2), k=k.view(1, 1, S, 3),
-        weight=torch.ones(1, 1, S, dtype=torch.float64), mask=torch.ones(1, 1, S, dtype=torch.bool),
-    )
+    obs = _observations(uv, m, k)
     q = torch.full((1, 1), 0.1, dtype=torch.float64)
     app = synthesize_appearance(model, cams, q)
     matches = match_points(obs, app, model.node_part, model.part_epsilon, max_distance_px=10.0)

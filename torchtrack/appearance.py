@@ -230,25 +230,12 @@ def synthesize_appearance(
 
     # --- regions of interest around the projected model --------------------------------------
     big = torch.finfo(x.dtype).max
-    u = torch.where(inside, uv[..., 0], torch.full_like(uv[..., 0], big))
-    v = torch.where(inside, uv[..., 1], torch.full_like(uv[..., 1], big))
-    x0 = u.amin(-1)
-    y0 = v.amin(-1)
-    u = torch.where(inside, uv[..., 0], torch.full_like(uv[..., 0], -big))
-    v = torch.where(inside, uv[..., 1], torch.full_like(uv[..., 1], -big))
-    x1 = u.amax(-1)
-    y1 = v.amax(-1)
-    any_in = inside.any(-1)
-    Wc, Hc = cameras.sizes[:, 0].view(1, C), cameras.sizes[:, 1].view(1, C)
-    roi = torch.stack(
-        [
-            (x0 - roi_margin_px).floor().clamp(min=0).where(any_in, torch.zeros_like(x0)),
-            (y0 - roi_margin_px).floor().clamp(min=0).where(any_in, torch.zeros_like(y0)),
-            (x1 + roi_margin_px + 1).ceil().where(any_in, torch.zeros_like(x1)),
-            (y1 + roi_margin_px + 1).ceil().where(any_in, torch.zeros_like(y1)),
-        ],
-        -1,
-    ).long()
-    roi[..., 2] = torch.minimum(roi[..., 2], Wc.to(roi))
-    roi[..., 3] = torch.minimum(roi[..., 3], Hc.to(roi))
+    inside2 = inside.unsqueeze(-1)
+    lo = torch.where(inside2, uv, torch.full_like(uv, big)).amin(2)  # (B, C, 2)
+    hi = torch.where(inside2, uv, torch.full_like(uv, -big)).amax(2)
+    any_in = inside.any(-1, keepdim=True)
+    size = cameras.sizes.to(uv).view(1, C, 2)
+    x0y0 = torch.where(any_in, (lo - roi_margin_px).floor().clamp(min=0), torch.zeros_like(lo))
+    x1y1 = torch.where(any_in, torch.minimum((hi + roi_margin_px + 1).ceil(), size), torch.zeros_like(hi))
+    roi = torch.cat([x0y0, x1y1], -1).long()
     return Appearance(x, n, J, uv, depth, n_cam, visible, contour, part_visibility, roi)

@@ -225,12 +225,13 @@ def track_sessions(
     infos = []
     failures: list[str] = []
     cfg_dict = config_to_dict(config)
+    model64, root64 = model.to(dtype=torch.float64, device="cpu"), root.double().cpu()
     for b, (s, o) in enumerate(zip(sessions, out_dirs)):
         keep = frames_arr < s.n_frames
         fr = frames_arr[keep]
         q = q_all[b, torch.as_tensor(keep)]
         with torch.no_grad():
-            poses = model.to(dtype=torch.float64, device="cpu").link_poses(q, root.double().cpu())
+            poses = model64.link_poses(q, root64)
         status = [
             {"frame": int(r["frame"]), "status": r["status"][b], "notes": r["notes"][b], "cameras": r["selected"][b]}
             for r in reports

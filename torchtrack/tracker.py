@@ -121,6 +121,11 @@ class Tracker:
             for row in backgrounds
         ]
         self.K = self.cameras.K.to(device="cpu", dtype=torch.float32)  # image evidence runs on the CPU
+        self._undistort = [None] * len(self.cameras)
+        for c in range(len(self.cameras)):
+            if bool((self.cameras.dist[c] != 0).any()):
+                one = self.cameras.subset([c]).to(device="cpu", dtype=torch.float32)
+                self._undistort[c] = lambda uv, cam=one: cam.undistort_pixels(uv[None].to(torch.float32))[0].to(uv)
         self.evidence_config = ev.evidence_config()
         self.last_matches: Matches | None = None
         self.last_appearance: Appearance | None = None  # at the last updated state (the "current" contour)
@@ -202,16 +207,8 @@ class Tracker:
         return ContourObservations.stack(rows, dtype=dtype, device=device), notes
 
     def _undistorter(self, c: int):
-        if not bool((self.cameras.dist[c] != 0).any()):
-            return None
-        cams = self.cameras
-
-        def undistort(uv: torch.Tensor) -> torch.Tensor:
-            full = uv.new_zeros(len(cams), uv.shape[0], 2)
-            full[c] = uv.to(full)
-            return cams.undistort_pixels(full)[c].to(uv)
-
-        return undistort
+        """``uv (N, 2) -> undistorted uv`` for camera ``c``, or None when it has no distortion."""
+        return self._undistort[c]
 
     def match_and_measure(self, obs: ContourObservations, camera_mask: torch.Tensor, predicted: Appearance):
         """MatchAndMeasure as the filter's measurement function ``u -> (residual, G, r_var, mask)``.

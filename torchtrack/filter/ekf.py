@@ -25,6 +25,7 @@ The pure functions are
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -827,14 +828,4 @@ def iterated_update(
     u_out, P_out = res.u, res.P
     if limited:
         u_out, P_out = apply_joint_limits(u_out, P_out, lo, hi)
-    return UpdateResult(
-        u=u_out,
-        P=P_out,
-        innovation=res.innovation,
-        mahalanobis=res.mahalanobis,
-        n_used=res.n_used,
-        gated=res.gated,
-        nis=res.nis,
-        used=res.used,
-        iterations=res.iterations,
-    )
+    return dataclasses.replace(res, u=u_out, P=P_out)
