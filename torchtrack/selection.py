@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["select_cameras", "part_contours", "motion_observability"]
+__all__ = ["CameraSelector", "select_cameras", "part_contours", "motion_observability"]
 
 
 def part_contours(appearance, node_part: torch.Tensor, n_parts: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -79,3 +79,46 @@ def select_cameras(
         rank = torch.argsort(torch.argsort(-score, dim=1), dim=1)  # 0 = best
         visible = visible & (rank < m)
     return visible
+
+
+class CameraSelector:
+    """SelectCameras for one model and rig, with what it keeps between frames (mesh tensors).
+
+    Args:
+        model: the :class:`~torchtrack.model.BodyModel`.
+        cameras: the :class:`~torchtrack.camera.Cameras` of the rig.
+        settings: :class:`~torchtrack.config.SelectionSettings`.
+        root: (4, 4) or (B, 4, 4) root pose.
+    """
+
+    def __init__(self, model, cameras, settings, root: torch.Tensor) -> None:
+        self.model, self.cameras, self.settings, self.root = model, cameras, settings, root
+        self._meshes = None
+
+    def __call__(self, predicted, q: torch.Tensor, current=None):
+        """The cameras each part takes forces from, with the indices behind the choice.
+
+        Args:
+            predicted: the :class:`~torchtrack.appearance.Appearance` of the predicted state ``q``.
+            q: (B, D) predicted joint values.
+            current: the appearance at the last updated state (None on the first frame).
+
+        Returns:
+            mask (B, C, P), visibility (B, C, P) and observability (B, C, P) or None.
+        """
+        sel = self.settings
+        if sel.method != "active":
+            return select_cameras(predicted, sel), predicted.part_visibility, None
+        from torchtrack.raster import RasterSettings, model_visibility, part_meshes_tensors
+
+        if self._meshes is None:
+            self._meshes = part_meshes_tensors(self.model, 1000)
+        with torch.no_grad():
+            vi = model_visibility(
+                self.model, self.cameras, q, self.root, meshes=self._meshes,
+                settings=RasterSettings(sigma_px=max(0.5, 0.5 / sel.raster_scale), raster_scale=sel.raster_scale),
+            ).index.to(q.dtype)
+        oi = None
+        if current is not None and current.uv.shape[0] == q.shape[0]:
+            oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1])
+        return select_cameras(predicted, sel, visibility=vi, observability=oi), vi, oi

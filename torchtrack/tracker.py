@@ -33,7 +33,7 @@ from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appeara
 from torchtrack.config import TrackerConfig
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
 from torchtrack.matching import ContourObservations, Matches, contour_measurements, match_points
-from torchtrack.selection import motion_observability, select_cameras
+from torchtrack.selection import CameraSelector
 
 __all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state"]
 
@@ -130,7 +130,7 @@ class Tracker:
         self.last_matches: Matches | None = None
         self.last_appearance: Appearance | None = None  # at the last updated state (the "current" contour)
         self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
-        self._raster_meshes = None
+        self.selector = CameraSelector(model, self.cameras, config.selection, self.root)
 
     # -- the paper's procedures ------------------------------------------------------------------
     def predict(self, state: EKFState) -> EKFState:
@@ -152,22 +152,7 @@ class Tracker:
         Returns:
             mask (B, C, P), visibility (B, C, P) and observability (B, C, P) or None.
         """
-        sel = self.config.selection
-        if sel.method != "active":
-            return select_cameras(appearance, sel), appearance.part_visibility, None
-        from torchtrack.raster import RasterSettings, model_visibility, part_meshes_tensors
-
-        if self._raster_meshes is None:
-            self._raster_meshes = part_meshes_tensors(self.model, 1000)
-        with torch.no_grad():
-            vi = model_visibility(
-                self.model, self.cameras, q, self.root, meshes=self._raster_meshes,
-                settings=RasterSettings(sigma_px=max(0.5, 0.5 / sel.raster_scale), raster_scale=sel.raster_scale),
-            ).index.to(q.dtype)
-        oi = None
-        if self.last_appearance is not None and self.last_appearance.uv.shape[0] == q.shape[0]:
-            oi = motion_observability(self.last_appearance, appearance, self.model.node_part, vi.shape[-1])
-        return select_cameras(appearance, sel, visibility=vi, observability=oi), vi, oi
+        return self.selector(appearance, q, self.last_appearance)
 
     def observe(self, images, appearance: Appearance) -> tuple[ContourObservations, list[list[str]]]:
         """Image evidence in every camera: silhouettes, occluding contours, Fit2DDeformableModel, k_z."""
