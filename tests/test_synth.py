@@ -153,6 +153,34 @@ def test_shape_error_rms():
     )
 
 
+def _rigid_fraction(model: trimesh.Trimesh, deformed: trimesh.Trimesh) -> float:
+    """Fraction of the (area-weighted RMS) normal displacement of ``deformed`` from ``model`` that a
+    rigid motion explains (point-to-plane fit), discretised over faces rather than vertices."""
+    disp = np.asarray(deformed.vertices) - np.asarray(model.vertices)
+    c, n, w = model.triangles_center, model.face_normals, np.sqrt(model.area_faces)
+    d = np.einsum("fkj,fj->f", disp[model.faces], n) / 3.0 * w  # mean normal displacement per face
+    A = np.concatenate([n, np.cross(c - c.mean(0), n)], 1) * w[:, None]
+    fit = A @ np.linalg.lstsq(A, d, rcond=1e-2)[0]  # the spin about the axis moves no face: left out
+    return float(np.linalg.norm(fit) / np.linalg.norm(d))
+
+
+def test_shape_error_has_no_rigid_part():
+    # an acquired model is registered to the subject: by default the field leaves no rigid misfit
+    mesh = trimesh.creation.capsule(height=0.25, radius=0.04, count=[24, 24]).subdivide_to_size(0.01)
+    merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    merged.merge_vertices()
+    tilt = {}
+    for keep in (False, True):
+        t = []
+        for seed in range(6):
+            out, disp = deform_mesh(mesh, 0.003, np.random.default_rng(seed), keep_rigid=keep)
+            assert np.sqrt(np.mean(disp**2)) == pytest.approx(0.003, rel=1e-9)
+            t.append(_rigid_fraction(merged, out))
+        tilt[keep] = np.mean(t)
+    assert tilt[True] > 0.2  # kept, a good part of the field is a rigid misfit
+    assert tilt[False] < 0.05
+
+
 # ----------------------------------------------------------------------------- protocols, rigs
 
 

@@ -76,6 +76,7 @@ def synthesize(
     noise: float = 2.0,
     seed: int = 0,
     shape_error_mm: float = 3.0,
+    shape_error_rigid: bool = False,
     rig: str | os.PathLike = "orthogonal3",
     overwrite: bool = False,
     progress: bool = True,
@@ -91,6 +92,8 @@ def synthesize(
         noise: sensor noise sigma in grey levels (0..255).
         seed: seeds the motion, shape error, backgrounds, albedo and noise.
         shape_error_mm: RMS deviation of the rendered subject's true shape from the session model.
+        shape_error_rigid: keep each part's rigid misfit in the shape error (by default it is removed:
+            see :func:`~torchtrack.synth.render.deform_mesh`).
         rig: a rig name (see :mod:`torchtrack.synth.rigs`) or a calibration.toml.
         overwrite: replace an existing session at ``out``.
         progress: print a progress bar on stderr.
@@ -138,7 +141,7 @@ def synthesize(
     for pi, pname in enumerate(model.part_names):
         mesh = model.part_meshes[pname]
         rng = np.random.default_rng([seed, 7, pi])
-        dm, _ = deform_mesh(mesh, shape_error_mm * 1e-3, rng)
+        dm, _ = deform_mesh(mesh, shape_error_mm * 1e-3, rng, keep_rigid=shape_error_rigid)
         parts.append(
             (
                 link_names.index(pname),
@@ -161,6 +164,7 @@ def synthesize(
                 "seed": seed,
                 "noise_sigma": float(noise),
                 "shape_error_mm": float(shape_error_mm),
+                "shape_error_rigid": bool(shape_error_rigid),
                 "rig": str(rig),
                 "size": list(size),
                 "renderer": "ray casting (trimesh + embree), 4x4 adaptive supersampling",
@@ -231,6 +235,11 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="RMS deviation of the true shape from the model, mm",
     )
     p.add_argument(
+        "--shape-error-rigid",
+        action="store_true",
+        help="keep each part's rigid misfit in the shape error (a constant pose offset; removed by default)",
+    )
+    p.add_argument(
         "--rig", default="orthogonal3", help="orthogonal3, ring4, degenerate4 or a calibration.toml"
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing session")
@@ -257,6 +266,7 @@ def run_from_args(args: argparse.Namespace) -> Path:
         noise=args.noise,
         seed=args.seed,
         shape_error_mm=args.shape_error,
+        shape_error_rigid=getattr(args, "shape_error_rigid", False),
         rig=args.rig,
         overwrite=args.overwrite,
         progress=not getattr(args, "no_progress", False),

@@ -306,12 +306,29 @@ def smooth_field(
     return np.cos(points @ (d * k[:, None]).T + phase) @ amp
 
 
+def rigid_normal_basis(vertices: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(V, 6) normal displacements of the six rigid motions: a motion ``t + w x p`` moves vertex p
+    along its normal n by ``n . t + (p x n) . w``."""
+    return np.concatenate([normals, np.cross(vertices, normals)], axis=1)
+
+
 def deform_mesh(
-    mesh: trimesh.Trimesh, rms: float, rng: np.random.Generator, *, wavelength: float | None = None
+    mesh: trimesh.Trimesh,
+    rms: float,
+    rng: np.random.Generator,
+    *,
+    wavelength: float | None = None,
+    keep_rigid: bool = False,
 ) -> tuple[trimesh.Trimesh, np.ndarray]:
     """Displace a mesh's vertices along their normals by a smooth random field of given RMS.
 
     Coincident vertices are merged first so the surface stays closed (no cracks at seams).
+
+    By default the field's rigid component is removed (its area-weighted least-squares fit by the
+    six rigid motions of the part), then the rest is scaled to the RMS. An acquired model is
+    registered to the subject, so its rigid misfit is a pose offset, not a shape error; kept, a
+    rigid tilt about a joint axis is exactly a constant joint offset that no tracker can tell
+    apart from the pose, and the "ground truth" pose is then no longer the best pose of the model.
 
     Args:
         mesh: the part mesh (any frame).
@@ -320,6 +337,7 @@ def deform_mesh(
         wavelength: field wavelength, default :data:`SHAPE_ERROR_WAVELENGTH` (12 cm: a few bumps
             per body part, like the local errors of an acquired model, rather than one tilt of a
             whole part).
+        keep_rigid: keep the field's rigid component.
 
     Returns:
         (deformed mesh, displacement (V,) along the normals of the returned mesh's vertices).
@@ -334,8 +352,15 @@ def deform_mesh(
     if wavelength is None:
         wavelength = SHAPE_ERROR_WAVELENGTH
     f = smooth_field(v, rng, wavelength=wavelength)
-    f = f * (rms / max(float(np.sqrt(np.mean(f * f))), 1e-15))
     n = np.asarray(m.vertex_normals, dtype=np.float64)
+    if not keep_rigid:
+        area = np.zeros(len(v))
+        np.add.at(area, np.asarray(m.faces).ravel(), np.repeat(m.area_faces / 3.0, 3))
+        w = np.sqrt(area / area.sum())[:, None]
+        A = rigid_normal_basis(v - v.mean(0), n)
+        coef, *_ = np.linalg.lstsq(A * w, f * w[:, 0], rcond=None)
+        f = f - A @ coef
+    f = f * (rms / max(float(np.sqrt(np.mean(f * f))), 1e-15))
     out = trimesh.Trimesh(v + f[:, None] * n, np.asarray(m.faces), process=False)
     return out, f
 
