@@ -133,3 +133,25 @@ def test_node_rim_radius_of_a_cylinder(scene):
     side = (n[:, 2].abs() < 1e-6) & (x[:, 2].abs() < LENGTH / 2 - 0.02)
     assert int(side.sum()) > 100
     torch.testing.assert_close(model.node_radius[side], torch.full_like(model.node_radius[side], R), rtol=0.02, atol=0)
+
+
+def test_end_on_cylinder_hides_its_far_rims(scene):
+    # seen along its axis, every side node of the cylinder is on a rim (normal orthogonal to the ray),
+    # but the far rings project inside the near one, behind the near cap: they are self-occluded and
+    # no occluding contour. A convex part's front is at most a radius nearer than its rim, so nodes
+    # up to 1.5 radii behind the near cap may stay; none farther.
+    model, _ = scene
+    near, far = 0.2, 0.2 + LENGTH  # distances of the two end rings from the camera
+    cams = Cameras.look_at(["end"], [[0.0, 0.0, near + LENGTH / 2]], [[0.0, 0.0, 0.0]], up=(0.0, 1.0, 0.0),
+                           size=(320, 240), focal=100.0)
+    app = synthesize_appearance(model, cams, torch.zeros(1, 1, dtype=torch.float64))
+    centre = cams.project(torch.zeros(1, 3, dtype=torch.float64))[0, 0]
+    radius = (app.uv[0, 0] - centre).norm(dim=-1)
+    outline = 100.0 * R / near  # 25 px; the far ring lies at 100 R / far = 8.3 px
+    contour = app.contour[0, 0]
+    assert int(contour.sum()) >= 12
+    assert float(radius[contour].max()) > outline - 1.0
+    assert float(radius[contour].min()) > 100.0 * R / (near + 1.5 * R) - 1.0  # 18.2 px
+    side = app.n_cam[0, 0, :, 2].abs() < 0.5
+    deep = side & (app.depth[0, 0] > near + 2 * R)
+    assert int(deep.sum()) > 100 and not bool(app.visible[0, 0][deep].any())  # all behind the near cap

@@ -29,18 +29,24 @@ class OccluderPoints:
         points: (M, 3) in the frame of their link.
         link: (M,) index into ``model.link_names``.
         part: (M,) index into ``model.part_names``.
+        half_width: (P,) half the second-largest principal extent of every part: how far its front
+            surface may lie in front of its rim (a forearm's radius, half a torso's width).
     """
 
     points: torch.Tensor
     link: torch.Tensor
     part: torch.Tensor
+    half_width: torch.Tensor
 
     @classmethod
     def from_model(cls, model, max_per_part: int = 2500) -> OccluderPoints:
-        pts, links, parts = [], [], []
+        pts, links, parts, half = [], [], [], []
         for p, name in enumerate(model.part_names):
             mesh = model.part_meshes[name]
             v = np.asarray(mesh.vertices, dtype=np.float64)
+            axes = np.linalg.svd(v - v.mean(0), full_matrices=False)[2] if len(v) >= 3 else np.eye(3)
+            extent = np.sort(np.ptp(v @ axes.T, axis=0))[::-1] if len(v) else np.zeros(3)
+            half.append(0.5 * float(extent[1]) if len(extent) > 1 else 0.0)
             c = np.asarray(mesh.triangles_center, dtype=np.float64)
             s = np.concatenate([v, c], 0)
             if len(s) > max_per_part:  # deterministic thinning
@@ -53,6 +59,7 @@ class OccluderPoints:
             torch.as_tensor(np.concatenate(pts), dtype=dtype, device=device),
             torch.as_tensor(np.concatenate(links), device=device),
             torch.as_tensor(np.concatenate(parts), device=device),
+            torch.as_tensor(half, dtype=dtype, device=device),
         )
 
 
@@ -210,6 +217,12 @@ def synthesize_appearance(
     inf = float("inf")
     other = other_part_depth(node_idx, node_part.view(1, 1, N), nearest_two(zbuf))
     hidden = other < depth - occlusion_tol
+    # self-occlusion: the part's own surface far in front of the node (a forearm seen end-on, behind
+    # its hand). The front of a part lies at most about its half width in front of its rim, so a node
+    # more than 1.5 half widths behind its part's front is hidden.
+    own_front = torch.gather(zbuf.flatten(2), 2, node_part.view(1, 1, N) * zbuf.shape[-1] + node_idx)
+    self_tol = torch.clamp(1.5 * occluders.half_width.to(depth)[node_part], min=occlusion_tol)
+    hidden = hidden | (own_front < depth - self_tol)
     visible = inside & node_ok & ~hidden
 
     # --- occluding contour: normal orthogonal to the viewing ray, on the model's outline -----
@@ -219,6 +232,12 @@ def synthesize_appearance(
     probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
     probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N), nearest_two(zraw))
     covered_outside = probe_ok & torch.isfinite(probe_other)
+    # the part itself may cover the outside too: a forearm seen end-on has rim nodes all round its
+    # length, and only the outermost ring lies on the outline (probed a cell further: the part's
+    # own samples reach its outline)
+    self_idx, self_ok = cells(uv + (outline_probe_px + cell_px) * n2d)
+    own = torch.gather(zraw.flatten(2), 2, node_part.view(1, 1, N) * zraw.shape[-1] + self_idx)
+    covered_outside = covered_outside | (self_ok & torch.isfinite(own))
     contour = visible & on_rim & ~covered_outside
 
     # --- coarse visibility index per part -----------------------------------------------------
