@@ -20,6 +20,7 @@ from torchtrack.filter import (
     discretize,
     ekf_predict,
     ekf_update,
+    huber_variance,
     innovation_form_update,
     iterated_update,
     riccati_integrate,
@@ -384,6 +385,42 @@ def test_iterated_update_reaches_map_solution():
     torch.testing.assert_close(one.P, ref.P, rtol=0, atol=0)
     # plain EKF is further from the MAP estimate than the iterated one
     assert float((ref.u - res.u).abs().max()) > 1e-6
+
+
+def test_huber_update_reaches_robust_map_solution():
+    # with outliers, the reweighted iterated update converges to the minimiser of the prior term plus
+    # Huber's cost of the normalised residuals, found here by a general-purpose optimiser
+    u_pred, P_pred, measure, z, h, r = _projection_problem()
+    z = z.clone()
+    z[:, :3] += 40.0 * r[:, :3].sqrt()  # three gross outliers per batch element
+    c = 1.5
+
+    def measure_out(u):
+        _, G, r_var, mask = measure(u)
+        return z - h(u[:, 3:]), G, r_var, mask
+
+    res = iterated_update(u_pred, P_pred, measure_out, iterations=200, tol=1e-12, huber=c)
+    plain = iterated_update(u_pred, P_pred, measure_out, iterations=30, tol=1e-12)
+    for b in range(u_pred.shape[0]):
+        Linv = np.linalg.inv(np.linalg.cholesky(P_pred[b].numpy()))
+
+        def cost(x, b=b, Linv=Linv):
+            prior = Linv @ (x - u_pred[b].numpy())
+            e = np.abs(((z[b] - h(torch.tensor(x)[None, 3:])[0]) / r[b].sqrt()).numpy())
+            return 0.5 * prior @ prior + np.where(e <= c, 0.5 * e**2, c * e - 0.5 * c**2).sum()
+
+        sol = scipy.optimize.minimize(cost, u_pred[b].numpy(), method="BFGS", options={"gtol": 1e-10})
+        np.testing.assert_allclose(res.u[b].numpy(), sol.x, rtol=1e-5, atol=1e-7)
+        assert cost(res.u[b].numpy()) < cost(plain.u[b].numpy())  # least squares pays for the outliers
+    # a threshold above every residual changes nothing; per-batch thresholds act per element
+    e, _, v, _ = measure_out(u_pred)
+    big = float((e.abs() / v.sqrt()).max()) + 1.0
+    torch.testing.assert_close(huber_variance(e, v, big), v, rtol=0, atol=0)
+    per = huber_variance(e, v, torch.tensor([c, big]))
+    torch.testing.assert_close(per[0], huber_variance(e, v, c)[0], rtol=0, atol=0)
+    torch.testing.assert_close(per[1], v[1], rtol=0, atol=0)
+    with pytest.raises(ValueError):
+        huber_variance(e, v, 0.0)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -51,6 +51,9 @@ class FilterSettings:
         lost_nis: a frame is *lost* when the mean normalised innovation squared of its matches exceeds this.
         lost_support: ... or when less than this fraction of a part's visible surface nodes projects inside
             the observed silhouettes.
+        huber: Huber threshold of the iterated update, in standard deviations of a measurement: rows with
+            larger residuals are down-weighted (iteratively reweighted least squares), which bounds the
+            pull of wrong matches and local shape errors. 0 gives plain least squares.
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
@@ -62,6 +65,7 @@ class FilterSettings:
     gate_chi2: float = field(default=16.0, metadata=_range(0.0, 1e6, lo_open=True))
     lost_nis: float = field(default=50.0, metadata=_range(0.0, 1e9, lo_open=True))
     lost_support: float = field(default=0.6, metadata=_range(0.0, 1.0))
+    huber: float = field(default=1.5, metadata=_range(0.0, 100.0))
 
 
 @dataclass(frozen=True)
@@ -95,7 +99,7 @@ class EvidenceSettings:
     refine_radius_px: float = field(default=3.0, metadata=_range(0.0, 50.0, lo_open=True))
     smoothness_px: float = field(default=2.0, metadata=_range(0.0, 1000.0))
     ctrl_spacing_px: float = field(default=3.0, metadata=_range(0.25, 100.0))
-    contour_spacing_px: float = field(default=2.0, metadata=_range(0.25, 50.0))
+    contour_spacing_px: float = field(default=3.0, metadata=_range(0.25, 50.0))
 
     def evidence_config(self):
         """The :class:`~torchtrack.evidence.EvidenceConfig` these settings describe."""
@@ -155,7 +159,7 @@ class ModelSettings:
         allow_outside_meshes: let mesh paths point outside the session folder.
     """
 
-    node_budget: int = field(default=600, metadata=_range(8, 10**6))
+    node_budget: int = field(default=1200, metadata=_range(8, 10**6))
     allow_outside_meshes: bool = False
 
 

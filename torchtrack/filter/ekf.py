@@ -44,6 +44,7 @@ __all__ = [
     "ekf_update",
     "innovation_form_update",
     "iterated_update",
+    "huber_variance",
     "apply_joint_limits",
     "truncated_variance_ratio",
 ]
@@ -180,7 +181,8 @@ class EKFState:
     def from_prior(cls, q: torch.Tensor, q_var, q_dot: torch.Tensor | None = None, q_dot_var=1.0) -> EKFState:
         """Uncorrelated Gaussian prior around ``q: (B, D)`` (velocity ``q_dot: (B, D)``, zero by default).
 
-        ``q_var`` and ``q_dot_var`` are scalars, ``(D,)`` or ``(B, D)`` variances.
+        ``q_var`` and ``q_dot_var`` are scalars, ``(D,)``, ``(B, 1)`` (one value per batch element) or
+        ``(B, D)`` variances.
         """
         _check_float("q", q)
         q_dot = torch.zeros_like(q) if q_dot is None else q_dot.to(q)
@@ -277,7 +279,8 @@ def discretize(
     Args:
         dt: step length, a float or a tensor ``()`` / ``(B,)``; > 0.
         n_dof: ``D``.
-        damping: ``c >= 0``: scalar, ``(D,)`` or ``(B, D)``.
+        damping: ``c >= 0``: scalar, ``(D,)`` or ``(B, D)`` (a per-batch value ``c: (B,)`` is passed as
+            ``c[:, None].expand(B, D)``).
         q_acc_var: continuous white-noise density on the accelerations: scalar, ``(D,)`` or ``(B, D)``.
         q_vel_var: continuous white-noise density on the velocities (``q`` equation); same shapes.
         dtype: result dtype; default: that of the first floating tensor argument, else the default dtype.
@@ -761,6 +764,20 @@ def apply_joint_limits(
 # iterated EKF
 # ----------------------------------------------------------------------------------------------------------
 @_no_autocast
+def huber_variance(residual: torch.Tensor, r_var: torch.Tensor, c: float) -> torch.Tensor:
+    """Row variances reweighted by Huber's weight: ``r_var / min(1, c / |residual / sqrt(r_var)|)``.
+
+    A row whose normalised residual exceeds ``c`` counts as if its variance grew with it, so its
+    pull on the estimate stays ``c`` standard deviations (the Huber cost's constant gradient).
+    """
+    if torch.is_tensor(c) and c.ndim > 0:  # one threshold per batch element
+        c = c.to(r_var).reshape(-1, 1)
+    elif not c > 0:
+        raise ValueError(f"the Huber threshold must be > 0, got {c}")
+    z = residual.abs() / r_var.clamp_min(torch.finfo(r_var.dtype).tiny).sqrt()
+    return r_var * torch.clamp(z / c, min=1.0)
+
+
 def iterated_update(
     u_pred: torch.Tensor,
     P_pred: torch.Tensor,
@@ -773,6 +790,7 @@ def iterated_update(
     block: int = 1,
     form: str = "information",
     tol: float | None = None,
+    huber: float | None = None,
 ) -> UpdateResult:
     """Iterated EKF: Gauss-Newton on ``|u - u_pred|^2_{P^-1} + |z - g(u)|^2_{R^-1}``.
 
@@ -795,6 +813,11 @@ def iterated_update(
         block: rows per measurement for gating.
         form: ``"information"`` or ``"innovation"``.
         tol: stop early once ``max |u_{i+1} - u_i| <= tol`` over the whole batch (None: never).
+        huber: robust threshold ``c`` in standard deviations, a float or ``(B,)`` (None: plain least
+            squares). Every
+            linearisation reweights its rows by Huber's ``w = min(1, c / |e / sigma|)`` of its residual
+            ``e`` (``r_var / w``): iteratively reweighted least squares, which keeps the quadratic cost
+            for inliers and bounds the pull of a wrong match or a local shape error.
 
     Returns:
         :class:`UpdateResult` of the last linearisation (``innovation`` is its pseudo-innovation).
@@ -818,6 +841,8 @@ def iterated_update(
             mask = torch.ones(residual.shape, dtype=torch.bool, device=residual.device)
         valid_g = torch.where(mask.unsqueeze(-1), G, torch.zeros((), dtype=G.dtype, device=G.device))
         pseudo = residual - (valid_g @ (u_pred - u_i).unsqueeze(-1)).squeeze(-1)
+        if huber is not None:
+            r_var = huber_variance(residual, r_var, huber)
         res = _update(u_pred, P_pred, pseudo, G, r_var, mask, gate_chi2, block, form, iterations=it + 1)
         u_next = _clamp_mean(res.u, lo, hi)[0] if limited else res.u
         step = (u_next - u_i).abs().max() if tol is not None else None
