@@ -174,6 +174,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
     p.add_argument("--config", help="TOML config (defaults when omitted)")
     p.set_defaults(func=_cmd_demo)
+
+    import importlib
+
+    for name, text in (
+        ("sweep", "run a config sweep over sessions and rank the settings"),
+    ):
+        mod = importlib.import_module(f"torchtrack.{name}")  # light modules: heavy imports are deferred
+        p = sub.add_parser(name, help=text)
+        mod.add_arguments(p)
+        p.set_defaults(func=mod.run_from_args)
     return parser
 
 

@@ -95,8 +95,8 @@ def match_points(
     part_epsilon: torch.Tensor,
     *,
     camera_mask: torch.Tensor | None = None,
-    eps_scale: float = 1.0,
-    max_distance_px: float = 20.0,
+    eps_scale: float | torch.Tensor = 1.0,
+    max_distance_px: float | torch.Tensor = 20.0,
     chunk: int = 8,
 ) -> Matches:
     """MatchPoints and MeasureDifference for every camera at once.
@@ -108,15 +108,19 @@ def match_points(
         part_epsilon: (P,) normal-variation measure epsilon_i of every part.
         camera_mask: (B, C, P) the cameras each part selected (all when omitted): contour points of a
             camera apply forces only to the parts that selected it.
-        eps_scale: multiplies epsilon_i.
-        max_distance_px: points farther than this from every candidate apply no force.
+        eps_scale: multiplies epsilon_i: a float, or (B,) one value per batch element.
+        max_distance_px: points farther than this from every candidate apply no force: a float, or (B,).
         chunk: batch elements processed at once (bounds the (S, N) distance matrices).
 
     Returns:
         The :class:`Matches`.
     """
     B, C, S = obs.mask.shape
-    eps = (part_epsilon * eps_scale).to(obs.z)[node_part]  # (N,)
+    if torch.is_tensor(eps_scale) and eps_scale.ndim > 0:  # one scale per batch element
+        scale = eps_scale.to(part_epsilon).reshape(-1, 1).expand(B, 1)
+        eps = (part_epsilon.unsqueeze(0) * scale).to(obs.z)[:, node_part]  # (B, N)
+    else:
+        eps = (part_epsilon * eps_scale).to(obs.z)[node_part]  # (N,)
     cand = appearance.contour  # (B, C, N)
     if camera_mask is not None:
         cand = cand & camera_mask[:, :, node_part]
@@ -127,7 +131,10 @@ def match_points(
     ok_c = torch.gather(cand, 2, order)  # (B, C, Nc)
     uv_c = torch.gather(appearance.uv, 2, order.unsqueeze(-1).expand(B, C, Nc, 2))
     n_c = torch.gather(appearance.n_cam, 2, order.unsqueeze(-1).expand(B, C, Nc, 3))
-    eps_c = eps[order]  # (B, C, Nc)
+    if eps.ndim == 1:
+        eps_c = eps[order]  # (B, C, Nc)
+    else:
+        eps_c = torch.gather(eps.unsqueeze(1).expand(B, C, -1), 2, order)
     inf = torch.tensor(float("inf"), dtype=obs.z.dtype, device=obs.z.device)
     nodes, dists = [], []
     for b0 in range(0, B, chunk):
@@ -141,6 +148,8 @@ def match_points(
         dists.append(best)
     node = torch.cat(nodes, 0)
     distance = torch.cat(dists, 0)
+    if torch.is_tensor(max_distance_px) and max_distance_px.ndim > 0:
+        max_distance_px = max_distance_px.to(distance).reshape(-1, 1, 1).expand(B, 1, 1)
     valid = obs.mask & (distance <= max_distance_px)
     node = torch.where(valid, node, torch.zeros_like(node))
     uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))

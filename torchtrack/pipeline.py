@@ -3,6 +3,11 @@
 Sessions that share a subject model, a rig and a frame rate are tracked together, as
 one batch of the filter. Each gets a result folder holding the files of
 SESSION_FORMAT.md, the config used (``config.toml``) and TensorBoard logs (``tb/``).
+
+A batch element may also carry settings of its own (``config`` as one config per
+element), and a session may appear more than once: its frames are then decoded once and
+its image evidence shared (see :class:`~torchtrack.tracker.Tracker`). That is how a
+config sweep tracks many settings in one run.
 """
 
 from __future__ import annotations
@@ -70,8 +75,8 @@ def _check_compatible(sessions) -> None:
 
 
 def _frame_source(sessions, cameras):
-    """``source(k) -> images[b][c]`` (or a reason string); frame k+1 is decoded in the background
-    while frame k is being tracked (decoding releases the GIL)."""
+    """``source(k) -> images[s][c]`` (or a reason string), one row per session; frame k+1 is decoded in
+    the background while frame k is being tracked (decoding releases the GIL)."""
     from concurrent.futures import ThreadPoolExecutor
 
     from torchtrack.io import FrameError
@@ -111,25 +116,32 @@ def _frame_source(sessions, cameras):
 def track_sessions(
     session_dirs: Sequence[str | Path],
     out_dirs: Sequence[str | Path],
-    config: TrackerConfig,
+    config: TrackerConfig | Sequence[TrackerConfig],
     *,
     overwrite: bool = False,
     device: str | torch.device = "cpu",
     dtype: torch.dtype = torch.float32,
     frames: tuple[int, int] | None = None,
     config_source: str | None = None,
+    share_evidence: bool = True,
 ) -> list[dict]:
     """Track sessions (as one batch) and write one result folder each.
 
     Args:
-        session_dirs: session folders; they must share model, rig and frame rate.
-        out_dirs: result folders, one per session.
-        config: the tracker settings.
+        session_dirs: session folders, one per batch element; they must share model, rig and frame rate.
+            A session named more than once (e.g. under several settings) is opened and decoded once.
+        out_dirs: result folders, one per batch element.
+        config: the tracker settings, or one config per batch element differing only in
+            :data:`~torchtrack.tracker.PER_BATCH_SETTINGS` (else ``ValueError``); each result folder
+            records its own.
         overwrite: replace earlier results.
         device: torch device of the filter and the model.
         dtype: float32 or float64.
         frames: (start, end) frame range, end exclusive (default: the whole sessions).
         config_source: where the config came from (recorded in run.json).
+        share_evidence: elements of one session share its image evidence, extracted in the union of their
+            regions of interest (False: each its own, as if tracked alone; see
+            :class:`~torchtrack.tracker.Tracker`).
 
     Returns:
         The run information written to each run.json.
@@ -140,10 +152,14 @@ def track_sessions(
     from torchtrack.io import open_session, write_results
     from torchtrack.io.results import atomic_write_text
     from torchtrack.tblog import RunLogger
-    from torchtrack.tracker import Tracker, initial_state
+    from torchtrack.tracker import Tracker, initial_state, shared_config
 
     if len(session_dirs) != len(out_dirs) or not session_dirs:
         raise ValueError("give one output folder per session")
+    configs = [config] * len(session_dirs) if isinstance(config, TrackerConfig) else list(config)
+    if len(configs) != len(session_dirs):
+        raise ValueError(f"{len(configs)} configs for {len(session_dirs)} sessions: give one config or one each")
+    config = shared_config(configs)
     out_dirs = [Path(o) for o in out_dirs]
     resolved = [o.resolve() for o in out_dirs]
     if len(set(resolved)) != len(resolved):
@@ -161,8 +177,13 @@ def track_sessions(
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise TorchtrackError(None, f"device {device!r} asked for, but CUDA is not available here")
     allow = config.model.allow_outside_meshes
-    sessions = [open_session(p, allow_outside_meshes=allow) for p in session_dirs]
-    _check_compatible(sessions)
+    unique: dict[Path, int] = {}  # each session folder is opened (and its frames decoded) once
+    for p in session_dirs:
+        unique.setdefault(Path(p).resolve(), len(unique))
+    sources = [unique[Path(p).resolve()] for p in session_dirs]
+    opened = [open_session(p, allow_outside_meshes=allow) for p in unique]
+    _check_compatible(opened)
+    sessions = [opened[i] for i in sources]  # per batch element
     first = sessions[0]
     n_frames = max(s.n_frames for s in sessions)
     start, end = (0, n_frames) if frames is None else frames
@@ -178,10 +199,14 @@ def track_sessions(
     root = torch.as_tensor(first.root_pose(), dtype=dtype, device=device)
     q0 = torch.stack([model.q_from_dict(s.initial) for s in sessions]).to(device=device, dtype=dtype)
     backgrounds = [
-        [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in sessions
+        [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
     ]
-    tracker = Tracker(model, cameras, config, first.fps, root, backgrounds)
-    u0, P0 = initial_state(model, q0, config)
+    uniform = all(c == config for c in configs)
+    tracker = Tracker(
+        model, cameras, config if uniform else configs, first.fps, root, backgrounds, sources=sources,
+        share_evidence=share_evidence,
+    )
+    u0, P0 = initial_state(model, q0, config if uniform else configs)
     for o in out_dirs:
         o.mkdir(parents=True, exist_ok=True)
         if overwrite and (o / "tb").is_dir():
@@ -193,7 +218,7 @@ def track_sessions(
     totals: dict[str, float] = {}
     t_run = time.perf_counter()
     bar = tqdm(total=end - start, desc="tracking", unit="frame", disable=not config.output.progress)
-    source = _frame_source(sessions, cameras)
+    source = _frame_source(opened, cameras)
     try:
         for rep in tracker.motion_estimation(start, end, u0, P0, source):
             for key, v in rep.timings.items():
@@ -224,7 +249,6 @@ def track_sessions(
     q_all = torch.stack([r["q"] for r in reports], 1)  # (B, T, D)
     infos = []
     failures: list[str] = []
-    cfg_dict = config_to_dict(config)
     model64, root64 = model.to(dtype=torch.float64, device="cpu"), root.double().cpu()
     for b, (s, o) in enumerate(zip(sessions, out_dirs)):
         keep = frames_arr < s.n_frames
@@ -238,6 +262,7 @@ def track_sessions(
             if r["frame"] < s.n_frames
         ]
         counts = {k: sum(1 for x in status if x["status"] == k) for k in ("tracked", "predicted", "lost")}
+        cfg_dict = config_to_dict(configs[b])
         info = {
             "session": str(s.root),
             "config": cfg_dict,
@@ -246,6 +271,7 @@ def track_sessions(
             "device": str(torch.device(device)),
             "dtype": str(dtype).replace("torch.", ""),
             "batch_size": len(sessions),
+            "shared_evidence": share_evidence and len(set(sources)) < len(sources),
             "timings": {
                 "setup_s": setup_s,
                 "tracking_s": run_s,

@@ -18,6 +18,13 @@ home in a module of its own (:mod:`torchtrack.filter`, :mod:`torchtrack.appearan
 The batch dimension B holds sessions (any other batch of states, such as hypotheses,
 goes through the same code). The filter, the appearance and the matching run on the
 model's device; image evidence runs on the CPU.
+
+Batch elements may also differ in their settings (a config sweep): each gets its own
+:class:`~torchtrack.config.TrackerConfig`, in which only the keys of
+:data:`PER_BATCH_SETTINGS` may differ. Elements may share an image source (``sources``):
+the frames of a source are decoded once, and its image evidence is extracted once per
+camera, in the union of its elements' regions of interest, for all elements that share
+the evidence settings.
 """
 
 from __future__ import annotations
@@ -30,16 +37,63 @@ from dataclasses import dataclass, field
 import torch
 
 from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appearance
-from torchtrack.config import TrackerConfig
+from torchtrack.config import TrackerConfig, config_to_dict
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
 from torchtrack.matching import ContourObservations, Matches, contour_measurements, match_points
 from torchtrack.selection import CameraSelector
 
-__all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state"]
+__all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state", "PER_BATCH_SETTINGS", "shared_config"]
 
-#: ``frame_source(k) -> images[b][c]``: a float tensor (H, W) in [0, 1], or a string saying why there
-#: is no image (a missing or corrupt frame).
+#: ``frame_source(k) -> images[s][c]``, one row per image source (per batch element unless the tracker
+#: was given ``sources``): a float tensor (H, W) in [0, 1], or a string saying why there is no image
+#: (a missing or corrupt frame).
 FrameSource = Callable[[int], Sequence[Sequence[torch.Tensor | str]]]
+
+#: The settings that may differ between the batch elements of one :class:`Tracker`, per config group.
+#: They enter the filter and the matching as (B,) tensors (or the evidence as one extraction per
+#: distinct value); every other setting is shared by the whole batch.
+PER_BATCH_SETTINGS: dict[str, tuple[str, ...]] = {
+    "filter": (
+        "damping", "acc_std", "meas_std_px", "init_q_std", "init_qdot_std", "gate_chi2", "lost_nis", "lost_support",
+        "huber",
+    ),
+    "matching": ("eps_scale", "max_distance_px"),
+    "evidence": ("unsupported_weight",),
+}
+
+
+def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
+    """The settings a batch shares: ``configs[0]``, after checking that the configs differ only in
+    :data:`PER_BATCH_SETTINGS`.
+
+    Raises:
+        ValueError: a setting outside :data:`PER_BATCH_SETTINGS` differs (the message names it), or
+            ``configs`` is empty.
+    """
+    if not configs:
+        raise ValueError("need at least one config")
+    first = config_to_dict(configs[0])
+    for b, cfg in enumerate(configs[1:], 1):
+        d = config_to_dict(cfg)
+        for group, values in first.items():
+            per_batch = PER_BATCH_SETTINGS.get(group, ())
+            for key, value in values.items():
+                if key not in per_batch and d[group][key] != value:
+                    raise ValueError(
+                        f"batch element {b} differs from element 0 in {group}.{key} ({d[group][key]!r} != "
+                        f"{value!r}), which cannot vary within a batch: track it in a separate run"
+                    )
+    return configs[0]
+
+
+def _per_batch(configs: Sequence[TrackerConfig] | None, group: str, key: str, like: torch.Tensor, *, square=False):
+    """One setting over the batch: a float when every element has the same value (the unbatched code
+    path), else a (B,) tensor in the dtype and on the device of ``like``."""
+    values = [getattr(getattr(cfg, group), key) for cfg in configs]
+    values = [float(v) ** 2 if square else float(v) for v in values]
+    if all(v == values[0] for v in values):
+        return values[0]
+    return torch.tensor(values, dtype=like.dtype, device=like.device)
 
 
 @dataclass
@@ -85,29 +139,76 @@ class Tracker:
     Args:
         model: the :class:`~torchtrack.model.BodyModel` (its dtype and device are the tracker's).
         cameras: the :class:`~torchtrack.camera.Cameras` of the rig.
-        config: the :class:`~torchtrack.config.TrackerConfig`.
+        config: the :class:`~torchtrack.config.TrackerConfig` of the whole batch, or one per batch
+            element, differing only in :data:`PER_BATCH_SETTINGS` (else ``ValueError``).
         fps: frame rate of the sessions.
         root: (4, 4) or (B, 4, 4) pose of the model's root in the world.
-        backgrounds: ``backgrounds[b][c]``: background images (H, W) in [0, 1]; ``None`` where the session
-            has precomputed masks, which the frame source then delivers in place of the images.
+        backgrounds: ``backgrounds[s][c]``: background images (H, W) in [0, 1] of every image source;
+            ``None`` where the session has precomputed masks, which the frame source then delivers in
+            place of the images.
+        sources: (B,) the image source (row of ``backgrounds`` and of the frame source's images) of every
+            batch element; default: one source per element.
+        share_evidence: extract the evidence of a source once for all its elements with the same evidence
+            settings, in the union of their regions of interest; with False every element gets its own, in
+            its own region, as if tracked alone (exact, slower).
+
+    Example:
+        Two settings of one session, its frames decoded once per frame::
+
+            tracker = Tracker(model, cameras, [cfg, cfg.replace(filter={"acc_std": 30.0})], fps, root,
+                              [backgrounds_of_the_session], sources=[0, 0])
     """
 
-    def __init__(self, model, cameras, config: TrackerConfig, fps: float, root: torch.Tensor, backgrounds):
+    def __init__(
+        self,
+        model,
+        cameras,
+        config: TrackerConfig | Sequence[TrackerConfig],
+        fps: float,
+        root: torch.Tensor,
+        backgrounds,
+        *,
+        sources: Sequence[int] | None = None,
+        share_evidence: bool = True,
+    ):
         from torchtrack.evidence import BackgroundModel
 
         self.model = model
         dtype, device = model.nodes_local.dtype, model.nodes_local.device
         self.cameras = cameras.to(device=device, dtype=dtype)
-        self.config = config
+        n_sources = len(backgrounds)
+        configs = None if isinstance(config, TrackerConfig) else list(config)
+        if sources is None:
+            sources = list(range(n_sources))
+        self.sources = [int(s) for s in sources]
+        if any(not 0 <= s < n_sources for s in self.sources):
+            raise ValueError(f"sources must index the {n_sources} rows of backgrounds, got {self.sources}")
+        if configs is not None and len(configs) != len(self.sources):
+            raise ValueError(f"{len(configs)} configs for {len(self.sources)} batch elements")
+        self.config = shared_config(configs) if configs is not None else config
+        self.configs = configs if configs is not None else [config] * len(self.sources)
         self.fps = float(fps)
         self.root = root.to(device=device, dtype=dtype)
         self.occluders = OccluderPoints.from_model(model)
-        fs = config.filter
         D = model.n_dof
+        B = len(self.sources)
+        like = model.nodes_local
+        c = _per_batch(self.configs, "filter", "damping", like)
+        acc_var = _per_batch(self.configs, "filter", "acc_std", like, square=True)
+        # per-batch values enter discretize as (B, D): a (B,) tensor would read as one value per dof
         self.Phi, self.Qd = discretize(
-            1.0 / self.fps, D, damping=fs.damping, q_acc_var=fs.acc_std**2, dtype=dtype, device=device
+            1.0 / self.fps, D, damping=c if isinstance(c, float) else c[:, None].expand(B, D),
+            q_acc_var=acc_var if isinstance(acc_var, float) else acc_var[:, None].expand(B, D),
+            dtype=dtype, device=device,
         )
-        ev = config.evidence
+        self.meas_var = _per_batch(self.configs, "filter", "meas_std_px", like, square=True)
+        self.gate_chi2 = _per_batch(self.configs, "filter", "gate_chi2", like)
+        self.lost_nis = _per_batch(self.configs, "filter", "lost_nis", like)
+        self.lost_support = [cfg.filter.lost_support for cfg in self.configs]
+        self.huber = _per_batch(self.configs, "filter", "huber", like) if hasattr(self.config.filter, "huber") else None
+        self.eps_scale = _per_batch(self.configs, "matching", "eps_scale", like)
+        self.max_distance_px = _per_batch(self.configs, "matching", "max_distance_px", like)
+        ev = self.config.evidence
         sizes = self.cameras.sizes.tolist()
         self.backgrounds = [
             [
@@ -127,10 +228,16 @@ class Tracker:
                 one = self.cameras.subset([c]).to(device="cpu", dtype=torch.float32)
                 self._undistort[c] = lambda uv, cam=one: cam.undistort_pixels(uv[None].to(torch.float32))[0].to(uv)
         self.evidence_config = ev.evidence_config()
+        # the evidence is extracted once per (source, evidence settings): its batch elements share it
+        groups: dict[tuple, list[int]] = {}
+        for b, cfg in enumerate(self.configs):
+            key = (self.sources[b], cfg.evidence.evidence_config(), None if share_evidence else b)
+            groups.setdefault(key, []).append(b)
+        self.evidence_groups: list[tuple[int, object, list[int]]] = [(s, e, bs) for (s, e, _), bs in groups.items()]
         self.last_matches: Matches | None = None
         self.last_appearance: Appearance | None = None  # at the last updated state (the "current" contour)
         self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
-        self.selector = CameraSelector(model, self.cameras, config.selection, self.root)
+        self.selector = CameraSelector(model, self.cameras, self.config.selection, self.root)
 
     # -- the paper's procedures ------------------------------------------------------------------
     def predict(self, state: EKFState) -> EKFState:
@@ -155,39 +262,50 @@ class Tracker:
         return self.selector(appearance, q, self.last_appearance)
 
     def observe(self, images, appearance: Appearance) -> tuple[ContourObservations, list[list[str]]]:
-        """Image evidence in every camera: silhouettes, occluding contours, Fit2DDeformableModel, k_z."""
+        """Image evidence in every camera: silhouettes, occluding contours, Fit2DDeformableModel, k_z.
+
+        ``images[s][c]`` holds one row per image source. The evidence of a source and camera is
+        extracted once for all the batch elements that share it (same source, same evidence
+        settings), in the union of their regions of interest; an element whose model is out of
+        view gets none.
+        """
         from torchtrack.evidence import extract_evidence
 
-        B, C = len(images), len(images[0])
-        rows, notes = [], []
+        B, C = appearance.roi.shape[:2]
+        rows: list[list[dict | None]] = [[None] * C for _ in range(B)]
+        notes: list[list[str]] = [[] for _ in range(B)]
         self.last_silhouettes = {}
         roi = appearance.roi.cpu().numpy()
-        for b in range(B):
-            row, note = [], []
-            for c in range(C):
-                img = images[b][c]
-                name = self.cameras.names[c]
+        for c in range(C):
+            name = self.cameras.names[c]
+            for s, ev_config, members in self.evidence_groups:
+                img = images[s][c]
                 if isinstance(img, str):
-                    row.append(None)
-                    note.append(f"{name}: {img}")
+                    for b in members:
+                        notes[b].append(f"{name}: {img}")
                     continue
-                x0, y0, x1, y1 = (int(v) for v in roi[b, c])
-                if x1 - x0 < 4 or y1 - y0 < 4:
-                    row.append(None)
-                    note.append(f"{name}: the model is out of view")
+                seen = []
+                for b in members:
+                    x0, y0, x1, y1 = (int(v) for v in roi[b, c])
+                    if x1 - x0 < 4 or y1 - y0 < 4:
+                        notes[b].append(f"{name}: the model is out of view")
+                    else:
+                        seen.append(b)
+                if not seen:
                     continue
+                box = roi[seen, c]
+                union = (int(box[:, 0].min()), int(box[:, 1].min()), int(box[:, 2].max()), int(box[:, 3].max()))
                 e = extract_evidence(
-                    img, self.backgrounds[b][c], self.K[c], (x0, y0, x1, y1), self.evidence_config,
-                    undistort=self._undistorter(c),
+                    img, self.backgrounds[s][c], self.K[c], union, ev_config, undistort=self._undistorter(c)
                 )
                 if e.empty:
-                    note.append(f"{name}: empty silhouette")
-                    row.append(None)
+                    for b in seen:
+                        notes[b].append(f"{name}: empty silhouette")
                     continue
-                row.append({"z": e.z, "normal": e.normals_2d, "k": e.k_z, "weight": e.weights})
-                self.last_silhouettes[(b, c)] = e.silhouette
-            rows.append(row)
-            notes.append(note)
+                found = {"z": e.z, "normal": e.normals_2d, "k": e.k_z, "weight": e.weights}
+                for b in seen:
+                    rows[b][c] = found
+                    self.last_silhouettes[(b, c)] = e.silhouette
         dtype, device = self.model.nodes_local.dtype, self.model.nodes_local.device
         return ContourObservations.stack(rows, dtype=dtype, device=device), notes
 
@@ -203,14 +321,15 @@ class Tracker:
         ``self.last_matches``.
         """
         m = self.config.matching
-        var = self.config.filter.meas_std_px**2
+        var = self.meas_var if isinstance(self.meas_var, float) else self.meas_var.unsqueeze(-1)  # float or (B, 1)
         D = self.model.n_dof
 
         def measure(u: torch.Tensor):
             app = self.synthesize_appearance(u[:, D:], reuse=predicted)
             matches = match_points(
                 obs, app, self.model.node_part, self.model.part_epsilon, camera_mask=camera_mask,
-                eps_scale=m.eps_scale, max_distance_px=m.max_distance_px,
+                eps_scale=self.eps_scale, max_distance_px=self.max_distance_px,
+                chunk=1,  # one element at a time: its (C, S, Nc) temporaries stay in cache (faster for B > 1)
             )
             residual, G, weight, mask = contour_measurements(
                 obs, matches, app, self.cameras, self.model.node_radius if m.rim_correction else None
@@ -246,9 +365,14 @@ class Tracker:
     def state_update(self, predicted: EKFState, measure) -> UpdateResult:
         """StateUpdate: iterated EKF update with Mahalanobis gating and joint limits."""
         f = self.config.filter
+        robust = {}
+        if isinstance(self.huber, float) and self.huber > 0:
+            robust["huber"] = self.huber
+        elif torch.is_tensor(self.huber):  # per element; 0 (plain least squares) as an infinite threshold
+            robust["huber"] = torch.where(self.huber > 0, self.huber, torch.full_like(self.huber, float("inf")))
         return iterated_update(
-            predicted.u, predicted.P, measure, iterations=f.iterations, gate_chi2=f.gate_chi2,
-            lower=self.model.lower, upper=self.model.upper,
+            predicted.u, predicted.P, measure, iterations=f.iterations, gate_chi2=self.gate_chi2,
+            lower=self.model.lower, upper=self.model.upper, **robust,
         )
 
     # -- the loop ----------------------------------------------------------------------------------
@@ -303,7 +427,7 @@ class Tracker:
         valid = update.used | update.gated
         mean_nis = (update.nis * valid).sum(1) / valid.sum(1).clamp_min(1).to(update.nis.dtype)
         all_gated = (update.n_used == 0) & update.gated.any(1)
-        lost = (mean_nis > self.config.filter.lost_nis) | all_gated
+        lost = (mean_nis > self.lost_nis) | all_gated
         ok = has_obs & ~lost & (update.n_used > 0)
         state = EKFState(
             torch.where(ok.unsqueeze(-1), update.u, predicted.u), torch.where(ok.view(B, 1, 1), update.P, predicted.P)
@@ -322,7 +446,7 @@ class Tracker:
             else:
                 for p, name in enumerate(self.model.part_names):
                     f = float(support[b, p])
-                    if f == f and f < self.config.filter.lost_support:  # not NaN and too low
+                    if f == f and f < self.lost_support[b]:  # not NaN and too low
                         status[b] = "lost"
                         notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
         return state, update, status, mean_nis
@@ -343,8 +467,26 @@ class _Clock:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
 
 
-def initial_state(model, q0: torch.Tensor, config: TrackerConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """u_start = (0, q0) and a diagonal P_start from the config. q0: (B, D)."""
-    f = config.filter
-    s = EKFState.from_prior(q0, q_var=f.init_q_std**2, q_dot_var=f.init_qdot_std**2)
+def initial_state(
+    model, q0: torch.Tensor, config: TrackerConfig | Sequence[TrackerConfig]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """u_start = (0, q0) and a diagonal P_start from the config, or from one config per batch element.
+
+    Args:
+        model: the body model.
+        q0: (B, D) start joint values.
+        config: the config of the batch, or B configs (their ``init_q_std`` and ``init_qdot_std``).
+
+    Returns:
+        u (B, 2D) and P (B, 2D, 2D).
+    """
+    configs = [config] * q0.shape[0] if isinstance(config, TrackerConfig) else list(config)
+    if len(configs) != q0.shape[0]:
+        raise ValueError(f"{len(configs)} configs for {q0.shape[0]} start states")
+
+    def var(key: str):
+        v = _per_batch(configs, "filter", key, q0, square=True)
+        return v if isinstance(v, float) else v.unsqueeze(-1)  # (B, 1) broadcasts over the dofs
+
+    s = EKFState.from_prior(q0, q_var=var("init_q_std"), q_dot_var=var("init_qdot_std"))
     return s.u, s.P
