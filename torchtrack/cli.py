@@ -178,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     import importlib
 
     for name, text in (
+        ("batch", "track every session of an archive (resumable; local workers or Ray)"),
         ("sweep", "run a config sweep over sessions and rank the settings"),
     ):
         mod = importlib.import_module(f"torchtrack.{name}")  # light modules: heavy imports are deferred
