@@ -178,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     import importlib
 
     for name, text in (
+        ("playback", "draw a result: overlays per camera, a free-viewpoint animation, kinematics plots"),
         ("batch", "track every session of an archive (resumable; local workers or Ray)"),
         ("sweep", "run a config sweep over sessions and rank the settings"),
     ):
