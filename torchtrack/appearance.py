@@ -169,7 +169,8 @@ def synthesize_appearance(
     n_cam = torch.einsum("cij,bnj->bcni", cameras.R.to(n), n)
     if reuse is not None:
         return Appearance(x, n, J, uv, depth, n_cam, reuse.visible, reuse.contour, reuse.part_visibility, reuse.roi)
-    ray = Xc / Xc.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(x.dtype).eps)
+    # (a * a).sum().sqrt() rather than .norm(): far faster on these strided einsum outputs on the CPU
+    ray = Xc / (Xc * Xc).sum(-1, keepdim=True).sqrt().clamp_min(torch.finfo(x.dtype).eps)
     cos = (n_cam * ray).sum(-1)  # (B, C, N)
 
     W = cameras.sizes[:, 0].to(x).view(1, C, 1)
@@ -228,7 +229,7 @@ def synthesize_appearance(
     # --- occluding contour: normal orthogonal to the viewing ray, on the model's outline -----
     on_rim = cos.abs() < contour_cos
     n2d = n_cam[..., :2]
-    n2d = n2d / n2d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    n2d = n2d / (n2d * n2d).sum(-1, keepdim=True).sqrt().clamp_min(1e-6)
     probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
     probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N), nearest_two(zraw))
     covered_outside = probe_ok & torch.isfinite(probe_other)
