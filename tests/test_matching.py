@@ -141,7 +141,7 @@ def test_end_on_cylinder_hides_its_far_rims(scene):
     # no occluding contour. A convex part's front is at most a radius nearer than its rim, so nodes
     # up to 1.5 radii behind the near cap may stay; none farther.
     model, _ = scene
-    near, far = 0.2, 0.2 + LENGTH  # distances of the two end rings from the camera
+    near = 0.2  # distance of the near end ring from the camera (the far one: near + LENGTH)
     cams = Cameras.look_at(["end"], [[0.0, 0.0, near + LENGTH / 2]], [[0.0, 0.0, 0.0]], up=(0.0, 1.0, 0.0),
                            size=(320, 240), focal=100.0)
     app = synthesize_appearance(model, cams, torch.zeros(1, 1, dtype=torch.float64))
