@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from torchtrack.observability import nearest_on_polyline, observability_index, order_contour, quad_area
+from torchtrack.observability import (
+    nearest_on_polyline,
+    observability_index,
+    order_contour,
+    outline_by_angle,
+    quad_area,
+)
 
 F64 = torch.float64
 
@@ -136,3 +142,58 @@ def test_shape_errors():
         observability_index(torch.zeros(1, 1, 1, 4, 2), torch.zeros(1, 1, 2, 4, 2))
     with pytest.raises(ValueError):
         order_contour(torch.zeros(4, 2), method="spiral")
+
+
+def test_outline_by_angle_thins_a_band_to_its_rim():
+    """A band of nodes between radii 8 and 10 (as the synthesised contour band is): the outline keeps
+    one node per sector, the outermost, in angular order; the observability of a change of scale is
+    then the annulus between the two rims."""
+    g = torch.Generator().manual_seed(0)
+    n = 2000
+    t = 2 * math.pi * torch.rand(n, generator=g, dtype=F64)
+    r = 8.0 + 2.0 * torch.rand(n, generator=g, dtype=F64)
+    r[:64] = 10.0  # the rim itself, in every sector
+    t[:64] = 2 * math.pi * (torch.arange(64, dtype=F64) + 0.5) / 64
+    band = torch.stack([r * torch.cos(t), r * torch.sin(t)], -1) + torch.tensor([50.0, 40.0], dtype=F64)
+    mask = torch.rand(n, generator=g) > 0.1
+    mask[:64] = True
+    out, ok = outline_by_angle(band[None], mask[None], bins=64)
+    assert out.shape == (1, 64, 2) and bool(ok.all())
+    d = out[0] - torch.tensor([50.0, 40.0], dtype=F64)
+    torch.testing.assert_close(d.norm(dim=-1), torch.full((64,), 10.0, dtype=F64), atol=0.05, rtol=0)
+    ang = torch.atan2(d[:, 1], d[:, 0])
+    assert bool((ang[1:] > ang[:-1]).all())  # increasing angle: a polyline
+    # a 10 % smaller copy: the outlines sweep (close to) the annulus between the rims
+    small = (band - torch.tensor([50.0, 40.0], dtype=F64)) * 0.9 + torch.tensor([50.0, 40.0], dtype=F64)
+    out2, ok2 = outline_by_angle(small[None], mask[None], bins=64)
+    oi = float(observability_index(out.view(1, 1, 1, 64, 2), out2.view(1, 1, 1, 64, 2), ok.view(1, 1, 1, 64),
+                                   ok2.view(1, 1, 1, 64)))  # fmt: skip
+    assert oi == pytest.approx(math.pi * (100 - 81), rel=0.01)
+    # invalid nodes never come back; an empty input gives an empty outline
+    none, ok0 = outline_by_angle(band[None], torch.zeros(1, n, dtype=torch.bool), bins=16)
+    assert not bool(ok0.any()) and none.shape == (1, 16, 2)
+    none, ok0 = outline_by_angle(torch.zeros(2, 3, 0, 2, dtype=F64), bins=16)
+    assert not bool(ok0.any()) and none.shape == (2, 3, 16, 2)
+    e, ek = none[:, :, None], ok0[:, :, None]
+    assert float(observability_index(e, e, ek, ek).abs().sum()) == 0
+
+
+def test_gaps_are_not_bridged_but_sparse_sectors_are():
+    """An outline hidden over two opposite eighths of a turn: with gaps, the index is the annulus
+    over the visible arcs; skipping the hidden nodes instead adds the bands between the chords across
+    the gaps. A sector left empty by sparse nodes is bridged."""
+    n = 64
+    t = 2 * math.pi * (torch.arange(n, dtype=F64) + 0.5) / n
+    ring = torch.stack([torch.cos(t), torch.sin(t)], -1)
+    shown = torch.ones(n, dtype=torch.bool)
+    shown[0:8] = shown[32:40] = False  # hidden stretches (symmetric: the centroid stays put)
+    shown[20] = shown[52] = False  # sectors without a node
+    cur, ok_c = outline_by_angle(10.0 * ring, shown, bins=n, compact=False)
+    pred, ok_p = outline_by_angle(9.0 * ring, shown, bins=n, compact=False)
+    assert int(ok_c.sum()) == n - 16 and bool(ok_c[20]) and bool(ok_c[52]) and not bool(ok_c[:8].any())
+    v = lambda x: x.view(1, 1, 1, n, -1).squeeze(-1)  # noqa: E731
+    a = lambda k: 0.5 * math.sin(2 * math.pi * k / n) * (100 - 81)  # noqa: E731  a ring quad over k sectors
+    gap = float(observability_index(v(cur), v(pred), v(ok_c), v(ok_p), gaps=True))
+    assert gap == pytest.approx(42 * a(1) + 2 * a(2), rel=1e-9)
+    skipped = float(observability_index(v(cur), v(pred), v(ok_c), v(ok_p)))
+    assert skipped == pytest.approx(42 * a(1) + 2 * a(2) + 2 * a(9), rel=1e-9)

@@ -11,6 +11,7 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 from torchtrack.camera import Cameras
 from torchtrack.raster import (
     RasterSettings,
+    bbox_visibility,
     model_visibility,
     part_meshes_tensors,
     soft_visibility,
@@ -242,3 +243,78 @@ def test_model_visibility_gradient_in_q_is_finite_float32():
     assert r.index.shape == (2, 1, len(model.part_names))
     r.index.sum().backward()
     assert torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The hard part-box raster of the selection path (bbox_visibility).
+
+
+@pytest.mark.parametrize("cx", [47.5, 12.0])  # 12: the near sphere is cut by the image's left edge
+def test_bbox_raster_two_spheres_match_ray_casting(cx):
+    v, f, fp = _spheres()
+    K = np.array([[120.0, 0, cx], [0, 120, 47.5], [0, 0, 1]])
+    size = (96, 96)
+    area, _, vi = _raycast_vi(v, f, fp, K, size, 2)
+    assert 0.1 < vi[1] < 0.8 and vi[0] == 1.0
+    r = bbox_visibility(torch.tensor(v)[None, None], torch.tensor(f), torch.tensor(fp), torch.tensor(K)[None],
+                        size=size, grid=48)  # fmt: skip
+    np.testing.assert_allclose(r.index[0, 0].numpy(), vi, atol=0.02)
+    np.testing.assert_allclose(r.area[0, 0].numpy(), area, rtol=0.03)
+    assert not r.index.requires_grad
+
+
+def test_bbox_raster_arm_in_front_of_torso_matches_ray_casting():
+    v, f, fp = _arm_torso_world()
+    cams = _rig()
+    Xc = cams.world_to_camera(torch.tensor(v)[None])
+    r = bbox_visibility(Xc, torch.tensor(f), torch.tensor(fp), cams, grid=32)
+    for c in range(len(cams)):
+        area, _, vi = _raycast_vi(Xc[0, c].numpy(), f, fp, cams.K[c].numpy(), tuple(cams.sizes[c].tolist()), 2)
+        assert vi[0] < 0.97 and vi[1] == 1.0
+        np.testing.assert_allclose(r.index[0, c].numpy(), vi, atol=0.02)
+        np.testing.assert_allclose(r.area[0, c].numpy(), area, rtol=0.05)
+
+
+def test_bbox_raster_agrees_with_the_fine_soft_raster_on_the_body_model():
+    """The coarse (32 x 32 samples per part box) hard index against the full-resolution soft one at
+    sigma = 0.05 px, six views of three poses of the upper body at 320x240; and a batch equals its
+    elements."""
+    from torchtrack import assets
+    from torchtrack.model import BodyModel
+
+    model = BodyModel.from_urdf(assets.upper_body_urdf(), dtype=F64)
+    meshes = part_meshes_tensors(model, max_faces_per_part=1000)
+    g = torch.Generator().manual_seed(0)
+    lo, hi = model.lower.clamp(-1.5, 1.5), model.upper.clamp(-1.5, 1.5)
+    q = torch.cat([torch.zeros(1, model.n_dof, dtype=F64), lo + (hi - lo) * torch.rand(2, model.n_dof, generator=g,
+                                                                                     dtype=F64)])  # fmt: skip
+    centre = model.link_poses(q[:1])[0, :, :3, 3].mean(0)
+    d = torch.tensor([[1, 0, 0.2], [0, -1, 0.1], [0, 0, 1], [-1, 0.3, 0], [0.7, 0.7, -0.3], [-0.6, -0.6, 0.5]],
+                     dtype=F64)  # fmt: skip
+    d = d / d.norm(dim=-1, keepdim=True)
+    up = torch.tensor([[0.0, 0, 1]] * 2 + [[1.0, 0, 0]] + [[0.0, 0, 1]] * 3, dtype=F64)
+    cams = Cameras.look_at([f"c{i}" for i in range(6)], centre + 2.5 * d, centre.expand(6, 3), up=up,
+                           size=(320, 240), focal=300.0)  # fmt: skip
+    fine = model_visibility(model, cams, q, meshes=meshes, settings=RasterSettings(sigma_px=0.05))
+    coarse = model_visibility(model, cams, q, meshes=meshes, grid=32)
+    seen = fine.area > 120  # below, the fine raster's own pixel quantisation reaches a few hundredths
+    err = (coarse.index - fine.index).abs()[seen]
+    assert seen.sum() > 80 and float(err.max()) < 0.03 and float(err.mean()) < 0.01
+    assert ((fine.index[seen] < 0.9) & (fine.index[seen] > 0.1)).sum() >= 10  # real occlusions among them
+    torch.testing.assert_close(coarse.area[seen], fine.area[seen], rtol=0.05, atol=0)
+    one = model_visibility(model, cams, q[1:2], meshes=meshes, grid=32)
+    torch.testing.assert_close(one.index, coarse.index[1:2])
+
+
+def test_bbox_raster_bad_inputs_and_empty():
+    K = torch.eye(3, dtype=F64)[None]
+    with pytest.raises(ValueError):
+        bbox_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.zeros(1), K, size=(4, 4), grid=0)
+    with pytest.raises(ValueError):
+        bbox_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.zeros(1), K)  # no size
+    behind = torch.tensor([[[[-1.0, -1, -4], [1, -1, -4], [0, 1, -4]]]], dtype=F64)
+    r = bbox_visibility(behind, torch.tensor([[0, 2, 1]]), torch.tensor([0]), K, size=(8, 8), n_parts=2)
+    assert r.index.shape == (1, 1, 2) and (r.area == 0).all() and (r.index == 0).all()
+    empty = bbox_visibility(torch.ones(2, 1, 3, 3, dtype=F64), torch.zeros(0, 3), torch.zeros(0), K, size=(4, 4),
+                            n_parts=2)  # fmt: skip
+    assert empty.index.shape == (2, 1, 2) and (empty.index == 0).all()

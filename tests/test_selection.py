@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -9,7 +11,7 @@ from torchtrack.appearance import synthesize_appearance
 from torchtrack.camera import Cameras
 from torchtrack.config import SelectionSettings
 from torchtrack.model import BodyModel
-from torchtrack.selection import motion_observability, select_cameras
+from torchtrack.selection import CameraSelector, motion_observability, part_contours, select_cameras
 
 # a big box (a torso) and a small ball right behind it (seen from +x)
 URDF = """<?xml version="1.0"?>
@@ -50,6 +52,17 @@ def test_camera_that_sees_nothing_of_a_part_is_not_selected(scene, method):
         vi = model_visibility(model, cams, q, settings=RasterSettings(sigma_px=0.5)).index
         assert float(vi[0, 0, ball]) < 0.05 and float(vi[0, 1, ball]) > 0.9
         mask = select_cameras(app, settings, visibility=vi)
+        # the tracker's path: the part-box raster, then the observability of the predicted motion
+        selector = CameraSelector(model, cams, settings, torch.eye(4, dtype=torch.float64))
+        mask2, vi2, oi2 = selector(app, q)
+        assert oi2 is None  # no current contour on the first frame
+        torch.testing.assert_close(vi2, vi, atol=0.03, rtol=0)
+        assert torch.equal(mask2, mask)
+        q1 = q + 0.02
+        app1 = synthesize_appearance(model, cams, q1)
+        mask3, _, oi3 = selector(app1, q1, app)
+        assert oi3.shape == (1, 2, 2) and float(oi3[0, 1, ball]) > 0
+        assert not bool(mask3[0, 0, ball]) and bool(mask3[0, 1, ball])
     else:
         assert float(app.part_visibility[0, 0, ball]) < 0.05
         mask = select_cameras(app, settings)
@@ -79,3 +92,114 @@ def test_motion_observability_sees_motion_across_the_view_only(scene):
     oi = motion_observability(a0, a1, model.node_part, 2)
     ball = model.part_names.index("ball")
     assert float(oi[0, 1, ball]) > 10.0  # the side camera sees the ball slide by ~7 px
+
+
+def test_visible_cameras_are_ordered_by_observability_and_degenerate_views_dropped():
+    vi = torch.tensor([[[0.9, 0.9], [0.1, 0.9], [0.8, 0.9], [0.7, 0.0]]])  # (B, C, P) = (1, 4, 2)
+    oi = torch.tensor([[[30.0, 5.0], [90.0, 0.3], [60.0, 2.0], [2.0, 50.0]]])
+    s = SelectionSettings(method="active", max_cameras=8)
+    # every visible camera: the ordering only matters with fewer than C allowed
+    assert select_cameras(None, s, visibility=vi, observability=oi)[0].T.tolist() == [
+        [True, False, True, True], [True, True, True, False]]  # fmt: skip
+    s2 = SelectionSettings(method="active", max_cameras=2)
+    assert select_cameras(None, s2, visibility=vi, observability=oi)[0].T.tolist() == [
+        [True, False, True, False], [True, False, True, False]]  # fmt: skip
+    # a visible camera whose view of the predicted motion is degenerate (below 10 % of the best),
+    # beyond the two most observant ones
+    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.1, keep_observant=2)
+    assert m[0].T.tolist() == [[True, False, True, False], [True, False, True, False]]
+    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.9, keep_observant=2)
+    assert m[0].T.tolist() == [[True, False, True, False], [True, False, True, False]]
+    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.9, keep_observant=1)
+    assert m[0].T.tolist() == [[False, False, True, False], [True, False, False, False]]
+    # by default three cameras are kept: with three visible, nothing is degenerate
+    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.9)
+    assert torch.equal(m, vi >= 0.2)
+    # "visible" orders by visibility and ignores the observability
+    s3 = SelectionSettings(method="visible", max_cameras=2)
+    assert select_cameras(None, s3, visibility=vi, observability=oi)[0, :, 0].tolist() == [True, False, True, False]
+    # no motion at all: nothing is degenerate relative to anything, every visible camera stays
+    m0 = select_cameras(None, s, visibility=vi, observability=torch.zeros_like(oi), min_observability=0.1)
+    assert torch.equal(m0, vi >= 0.2)
+
+
+DOLLY = """<?xml version="1.0"?>
+<robot name="dolly">
+  <link name="base"/>
+  <link name="ball"><visual><geometry><sphere radius="0.1"/></geometry></visual></link>
+  <joint name="along" type="prismatic">
+    <parent link="base"/><child link="ball"/><origin xyz="0 0 0"/><axis xyz="1 0 0"/>
+    <limit lower="-1" upper="1" effort="1" velocity="1"/>
+  </joint>
+</robot>
+"""
+
+
+@pytest.mark.parametrize("dz", [-0.5, 0.3])
+def test_observability_of_a_translation_along_the_optical_axis_is_the_annulus(tmp_path, dz):
+    """A sphere of radius R at distance d images as a disc of radius f R / sqrt(d^2 - R^2); moving it
+    along the optical axis sweeps the annulus between the two discs."""
+    path = tmp_path / "dolly.urdf"
+    path.write_text(DOLLY)
+    model = BodyModel.from_urdf(path, node_budget=800, dtype=torch.float64)
+    f, R, d = 800.0, 0.1, 3.0
+    cams = Cameras.look_at(["axis"], [[d, 0.0, 0.0]], [[0.0, 0.0, 0.0]], size=(320, 240), focal=f)
+    a0 = synthesize_appearance(model, cams, torch.zeros(1, 1, dtype=torch.float64))
+    a1 = synthesize_appearance(model, cams, torch.full((1, 1), dz, dtype=torch.float64))
+    r0, r1 = (f * R / math.sqrt(x * x - R * R) for x in (d, d - dz))
+    exact = math.pi * abs(r0 * r0 - r1 * r1)
+    oi = float(motion_observability(a0, a1, model.node_part, 1)[0, 0, 0])
+    assert oi == pytest.approx(exact, rel=0.1)
+    # the outline is the disc's rim: its nodes lie about r0 from the centre
+    pts, ok = part_contours(a0, model.node_part, 1)
+    rad = (pts[0, 0, 0][ok[0, 0, 0]] - torch.tensor([159.5, 119.5], dtype=torch.float64)).norm(dim=-1)
+    assert ok.sum() >= 48 and float((rad - r0).abs().max()) < 0.05 * r0
+
+
+def test_contour_points_apply_forces_only_to_the_parts_that_selected_the_camera(scene):
+    """match_points with a camera mask: no point of a camera is matched to a part that left it out."""
+    from torchtrack.matching import ContourObservations, match_points
+
+    model, cams = scene
+    q = torch.zeros(1, 1, dtype=torch.float64)
+    app = synthesize_appearance(model, cams, q)
+    ball, torso = model.part_names.index("ball"), model.part_names.index("torso")
+    # observations: the model's own contour nodes, with their camera-frame normals as k_z
+    C = len(cams)
+    rows = []
+    for c in range(C):
+        sel = app.contour[0, c]
+        n = app.n_cam[0, c][sel]
+        rows.append({"z": app.uv[0, c][sel], "normal": torch.nn.functional.normalize(n[:, :2], dim=-1), "k": n,
+                     "weight": torch.ones(int(sel.sum()), dtype=torch.float64)})  # fmt: skip
+    obs = ContourObservations.stack([rows], dtype=torch.float64)
+    eps = torch.full((2,), 0.5, dtype=torch.float64)
+    full = match_points(obs, app, model.node_part, eps)
+    part_of = model.node_part[full.node]
+    assert bool((full.valid[0, 1] & (part_of[0, 1] == ball)).any())  # the side camera feeds the ball...
+    mask = torch.ones(1, C, 2, dtype=torch.bool)
+    mask[0, 1, ball] = False  # ... until the ball leaves it out
+    m = match_points(obs, app, model.node_part, eps, camera_mask=mask)
+    part_of = model.node_part[m.node]
+    assert not bool((m.valid[0, 1] & (part_of[0, 1] == ball)).any())
+    assert bool((m.valid[0, 1] & (part_of[0, 1] == torso)).any())
+    assert torch.equal(m.valid[0, 0], full.valid[0, 0]) and torch.equal(m.node[0, 0], full.node[0, 0])
+
+
+def test_active_selection_in_the_tracking_loop(tmp_path):
+    """method = "active" end to end: the tracker's contract holds and the choices reach run.json."""
+    import json
+
+    from torchtrack.config import TrackerConfig
+    from torchtrack.pipeline import track_sessions
+    from torchtrack.synth.generate import synthesize
+
+    session = synthesize("groove", tmp_path / "s", frames=3, size=(160, 120), progress=False)
+    cfg = TrackerConfig().replace(selection={"method": "active"}, output={"progress": False, "tensorboard": False})
+    info = track_sessions([session], [tmp_path / "r"], cfg)[0]
+    frames = json.loads((tmp_path / "r" / "run.json").read_text())["frames"]
+    assert [f["frame"] for f in frames] == [0, 1, 2] and sum(info["frame_counts"].values()) == 3
+    for f in frames:
+        assert set(f["cameras"]) == {"torso", "neck", "head", "r_upper_arm", "r_forearm", "l_upper_arm", "l_forearm"}
+        assert all(set(c) <= {"front", "side", "top"} for c in f["cameras"].values())
+        assert len(f["cameras"]["r_forearm"]) >= 2  # the tracked arm is seen from two cameras at least

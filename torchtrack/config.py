@@ -137,17 +137,23 @@ class SelectionSettings:
 
     Attributes:
         method: ``"visible"`` uses the cameras in which a part is visible (coarse node-count visibility);
-            ``"active"`` the paper's ordering: soft-rasteriser visibility, then observability of the
+            ``"active"`` the paper's ordering: rasterised visibility index, then observability of the
             predicted motion; ``"all"`` every camera.
         min_visibility: a part is visible from a camera when its visibility index is at least this.
         max_cameras: at most this many cameras per part (m in the paper).
-        raster_scale: sampling density of the soft rasteriser for ``"active"`` (1 = every pixel).
+        raster_grid: ``"active"``: samples per side of each part's projected bounding box in the
+            visibility raster.
+        min_observability: ``"active"`` also drops a visible camera whose observability index is below
+            this fraction of the part's best camera's (a degenerate view)...
+        keep_observant: ... but never one of this many most observant visible cameras.
     """
 
     method: str = field(default="visible", metadata=_range(choices=("visible", "active", "all")))
     min_visibility: float = field(default=0.2, metadata=_range(0.0, 1.0))
     max_cameras: int = field(default=8, metadata=_range(1, 1000))
-    raster_scale: float = field(default=0.25, metadata=_range(0.01, 1.0))
+    raster_grid: int = field(default=32, metadata=_range(4, 1024))
+    min_observability: float = field(default=0.2, metadata=_range(0.0, 1.0))
+    keep_observant: int = field(default=3, metadata=_range(1, 1000))
 
 
 @dataclass(frozen=True)

@@ -13,14 +13,26 @@ Conventions:
 * each quad's area is the absolute value of its shoelace area; for a self-intersecting (bow-tie)
   quad that is the difference of its two lobes, as the shoelace formula gives;
 * contours are closed by default: the last valid node is followed by the first;
-* invalid (masked) nodes are skipped: the valid nodes, in their given order, form the polyline.
+* invalid (masked) nodes are skipped: the valid nodes, in their given order, form the polyline;
+  with ``gaps=True`` they break it instead (a hidden stretch of outline sweeps no area).
+
+The synthesised occluding contour of a part is a *band* of nodes (those whose normal is nearly
+orthogonal to the viewing ray), hundreds of them on a large part; :func:`outline_by_angle` thins
+it to one node per angular sector about the centroid, the outermost (the outline of a
+star-shaped projection), already in polyline order. That bounds the nearest-point search at
+``bins^2`` pairs per part and camera and removes the zigzag of a band taken in angular order (on a
+sphere moved along the optical axis the band gives 70-85 % of the analytic annulus, the outline
+93-99 %). Kept in sector slots, the empty sectors of a partly hidden outline are gaps that no quad
+bridges (runs of one or two, from sparse nodes, are bridged).
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-__all__ = ["quad_area", "nearest_on_polyline", "observability_index", "order_contour"]
+__all__ = ["quad_area", "nearest_on_polyline", "observability_index", "order_contour", "outline_by_angle"]
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -65,8 +77,24 @@ def _successor(n: torch.Tensor, K: int, closed: bool):
     return nxt, ok
 
 
+def _gap_successor(mask: torch.Tensor, closed: bool):
+    """With gaps: the next slot, and whether slot i and slot i + 1 are both valid (an edge)."""
+    K = mask.shape[-1]
+    i = torch.arange(K, device=mask.device)
+    nxt = ((i + 1) % max(K, 1)).expand(*mask.shape[:-1], K)
+    ok = mask & torch.gather(mask, -1, nxt)
+    if not closed:
+        ok = ok & (i + 1 < K)
+    return nxt, ok
+
+
 def nearest_on_polyline(
-    points: torch.Tensor, polyline: torch.Tensor, mask: torch.Tensor | None = None, *, closed: bool = True
+    points: torch.Tensor,
+    polyline: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    closed: bool = True,
+    gaps: bool = False,
 ) -> torch.Tensor:
     """Nearest point on a polyline to each query point.
 
@@ -75,28 +103,42 @@ def nearest_on_polyline(
         polyline: (*, K2, 2) ordered nodes.
         mask: (*, K2) valid nodes (default all).
         closed: the last valid node joins the first.
+        gaps: invalid nodes break the polyline (segments join adjacent valid slots only; a valid node
+            between two gaps is a point) instead of being skipped.
 
     Returns:
         nearest: (*, K, 2); for a polyline of a single valid node, that node; with none, the query itself.
     """
     if mask is None:
         mask = torch.ones(polyline.shape[:-1], dtype=torch.bool, device=polyline.device)
-    pts, valid, n = _compact(polyline, mask)
-    K2 = pts.shape[-2]
-    nxt, ok = _successor(n, K2, closed)
-    a = pts
-    b = torch.gather(pts, -2, nxt[..., None].expand(*nxt.shape, 2))
-    single = (n == 1)[..., None] & valid  # a lone node is a degenerate segment
-    ok = ok | single
+    mask = mask.bool()
+    if gaps:
+        a, n = polyline, mask.sum(-1)
+        nxt, edge = _gap_successor(mask, closed)
+        b = torch.where(edge[..., None], torch.gather(a, -2, nxt[..., None].expand(*nxt.shape, 2)), a)
+        ok = mask  # every valid slot: its segment to the next one, or itself
+    else:
+        pts, valid, n = _compact(polyline, mask)
+        K2 = pts.shape[-2]
+        nxt, ok = _successor(n, K2, closed)
+        a = pts
+        b = torch.gather(pts, -2, nxt[..., None].expand(*nxt.shape, 2))
+        single = (n == 1)[..., None] & valid  # a lone node is a degenerate segment
+        ok = ok | single
     eps = float(torch.finfo(points.dtype).eps)
-    ab = (b - a)[..., None, :, :]  # (*, 1, K2, 2)
-    ap = points[..., :, None, :] - a[..., None, :, :]  # (*, K, K2, 2)
-    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(eps)).clamp(0.0, 1.0)
-    foot = a[..., None, :, :] + t[..., None] * ab
-    d2 = ((points[..., :, None, :] - foot) ** 2).sum(-1)
+    ab = b - a  # (*, K2, 2)
+    inv = 1.0 / (ab * ab).sum(-1).clamp_min(eps)
+    ax, ay, abx, aby = a[..., None, :, 0], a[..., None, :, 1], ab[..., None, :, 0], ab[..., None, :, 1]
+    apx = points[..., :, None, 0] - ax  # (*, K, K2), one coordinate at a time
+    apy = points[..., :, None, 1] - ay
+    t = ((apx * abx + apy * aby) * inv[..., None, :]).clamp(0.0, 1.0)
+    dx = apx - t * abx
+    dy = apy - t * aby
+    d2 = dx * dx + dy * dy
     d2 = torch.where(ok[..., None, :], d2, torch.full_like(d2, float("inf")))
-    j = d2.argmin(-1)  # (*, K)
-    best = torch.gather(foot, -2, j[..., None, None].expand(*j.shape, 1, 2)).squeeze(-2)
+    j = d2.argmin(-1, keepdim=True)  # (*, K, 1)
+    jj = j.expand(*j.shape[:-1], 2)  # (*, K, 2): the nearest segment of every query
+    best = torch.gather(a, -2, jj) + torch.gather(t, -1, j) * torch.gather(ab, -2, jj)
     return torch.where((n > 0)[..., None, None], best, points)
 
 
@@ -107,6 +149,7 @@ def observability_index(
     predicted_mask: torch.Tensor | None = None,
     *,
     closed: bool = True,
+    gaps: bool = False,
 ) -> torch.Tensor:
     """The observability index of every part in every camera.
 
@@ -116,6 +159,10 @@ def observability_index(
         current_mask: (B, C, P, K) valid current nodes (default all).
         predicted_mask: (B, C, P, K2) valid predicted nodes (default all).
         closed: both contours are closed curves.
+        gaps: invalid nodes break both contours instead of being skipped: quads only join adjacent
+            valid slots of the current contour, nearest points only lie on segments between adjacent
+            valid slots of the predicted one (or on its isolated nodes). For outlines in angular
+            sectors (:func:`outline_by_angle`), where an empty sector is a hidden stretch of outline.
 
     Returns:
         index: (B, C, P) sum of ``|area(C_i, C_{i+1}, P_{i+1}, P_i)|``, square pixels; 0 where a
@@ -135,10 +182,13 @@ def observability_index(
         current_mask = torch.ones(current.shape[:-1], dtype=torch.bool, device=current.device)
     if predicted_mask is None:
         predicted_mask = torch.ones(predicted.shape[:-1], dtype=torch.bool, device=predicted.device)
-    cur, _, n = _compact(current, current_mask.bool())
-    near = nearest_on_polyline(cur, predicted, predicted_mask.bool(), closed=closed)
-    K = cur.shape[-2]
-    nxt, ok = _successor(n, K, closed)
+    if gaps:
+        cur = current
+        nxt, ok = _gap_successor(current_mask.bool(), closed)
+    else:
+        cur, _, n = _compact(current, current_mask.bool())
+        nxt, ok = _successor(n, cur.shape[-2], closed)
+    near = nearest_on_polyline(cur, predicted, predicted_mask.bool(), closed=closed, gaps=gaps)
     g = nxt[..., None].expand(*nxt.shape, 2)
     area = quad_area(cur, torch.gather(cur, -2, g), torch.gather(near, -2, g), near)
     has_pred = predicted_mask.bool().any(-1, keepdim=True)
@@ -206,3 +256,84 @@ def order_contour(
         raise ValueError(f"method must be 'angle' or 'chain', got {method!r}")
     ordered = torch.gather(points, -2, order[..., None].expand(*order.shape, 2))
     return ordered, torch.gather(mask, -1, order)
+
+
+def _bridge(node: torch.Tensor, ok: torch.Tensor, bridge: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fill cyclic runs of at most ``bridge`` invalid slots between valid ones with the slot before them."""
+    prev = torch.full_like(node, -1)  # the node of the nearest valid slot before, within ``bridge``
+    gap_prev = torch.zeros_like(node)
+    for s in range(bridge, 0, -1):  # nearest last, so it wins
+        shifted_ok, shifted = ok.roll(s, -1), node.roll(s, -1)
+        prev = torch.where(shifted_ok, shifted, prev)
+        gap_prev = torch.where(shifted_ok, torch.full_like(gap_prev, s), gap_prev)
+    gap_next = torch.zeros_like(node)
+    for s in range(bridge, 0, -1):
+        gap_next = torch.where(ok.roll(-s, -1), torch.full_like(gap_next, s), gap_next)
+    fill = ~ok & (gap_prev > 0) & (gap_next > 0) & (gap_prev + gap_next - 1 <= bridge)
+    return torch.where(fill, prev, node), ok | fill
+
+
+def outline_by_angle(
+    points: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    bins: int = 64,
+    compact: bool = True,
+    bridge: int = 2,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Thin a band of contour nodes to its outline: the outermost node in each angular sector.
+
+    The sectors are ``bins`` equal angles about the centroid of the valid nodes; the kept nodes come
+    in increasing angle (polyline order for a star-shaped outline).
+
+    Args:
+        points: (*, K, 2) nodes.
+        mask: (*, K) valid nodes (default all).
+        bins: number of sectors; at most ``bins`` nodes are kept.
+        compact: valid nodes first; otherwise slot ``s`` holds sector ``s`` (invalid when the sector is
+            empty: a gap, for ``observability_index(..., gaps=True)``).
+        bridge: without ``compact``, runs of at most this many empty sectors between two valid ones
+            (sparse nodes rather than a hidden stretch of outline) are filled with the node before
+            them, which joins the outline across them.
+
+    Returns:
+        outline: (*, bins, 2) and its mask (*, bins).
+
+    Example:
+        >>> pts = torch.tensor([[2.0, 1], [0.5, 0.25], [-1, 2], [-2, -1], [-0.5, -0.25], [1, -2]])
+        >>> outline, ok = outline_by_angle(pts, bins=4)  # the two inner nodes go
+        >>> outline.tolist(), ok.tolist()
+        ([[-2.0, -1.0], [1.0, -2.0], [2.0, 1.0], [-1.0, 2.0]], [True, True, True, True])
+    """
+    if mask is None:
+        mask = torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
+    mask = mask.bool()
+    lead, K = points.shape[:-2], points.shape[-2]
+    if K == 0:  # no node at all
+        return points.new_zeros(*lead, bins, 2), torch.zeros(*lead, bins, dtype=torch.bool, device=points.device)
+    pts = points.reshape(-1, K, 2)
+    m = mask.reshape(-1, K)
+    n = pts.shape[0]
+    with torch.no_grad():
+        w = m[..., None].to(pts.dtype)
+        centroid = (pts * w).sum(-2, keepdim=True) / w.sum(-2, keepdim=True).clamp_min(1.0)
+        d = (pts - centroid).detach()
+        ang = torch.atan2(d[..., 1], d[..., 0])
+        sector = ((ang + math.pi) * (bins / (2 * math.pi))).floor().long().clamp(0, bins - 1)
+        radius = torch.where(m, d.norm(dim=-1), torch.full_like(ang, -1.0))
+        key = torch.arange(n, device=pts.device)[:, None] * bins + sector  # (n, K)
+        best = radius.new_full((n * bins,), -1.0).scatter_reduce(0, key.reshape(-1), radius.reshape(-1), "amax")
+        win = m & (radius == best[key])
+        node = torch.full((n * bins,), -1, dtype=torch.long, device=pts.device)
+        node = node.scatter_reduce(
+            0, key[win], torch.arange(K, device=pts.device).expand(n, K)[win], "amax", include_self=True
+        ).view(n, bins)
+        ok = node >= 0
+        if compact:
+            first = torch.argsort((~ok).to(torch.int8), dim=-1, stable=True)  # valid sectors first, in order
+            node, ok = torch.gather(node, -1, first), torch.gather(ok, -1, first)
+        elif bridge > 0 and bins > bridge + 1:
+            node, ok = _bridge(node, ok, bridge)
+        node = node.clamp_min(0)
+    out = torch.gather(pts, -2, node[..., None].expand(n, bins, 2))
+    return out.view(*lead, bins, 2), ok.view(*lead, bins)

@@ -3,13 +3,20 @@
 The selection is a pluggable step. The built-in policies:
 
 * ``"all"``: every camera for every part;
-* ``"visible"``: the cameras from which a part is visible (visibility index at least
-  ``min_visibility``), at most ``max_cameras`` of them, the most visible first;
-* ``"active"``: the paper's ordering phase. A part is visible from a camera when its
-  visibility index, from the soft rasteriser, is at least ``min_visibility``; the visible
-  cameras are ordered by the observability index of the part's predicted motion (the area
-  swept between its current and predicted occluding contours) and the best ``max_cameras``
-  are used.
+* ``"visible"``: the cameras from which a part is visible (the appearance's node-count visibility
+  index at least ``min_visibility``), at most ``max_cameras`` of them, the most visible first;
+* ``"active"``: the paper's ordering phase. A part is visible from a camera when its visibility
+  index (visible over unoccluded projected area, from the hard part-box raster
+  :func:`~torchtrack.raster.bbox_visibility`) is at least ``min_visibility``; the visible cameras
+  are ordered by the observability index of the part's predicted motion (the area swept between its
+  current and predicted occluding contours, :mod:`torchtrack.observability`) and the best
+  ``max_cameras`` are used. A visible camera whose view of the predicted motion is degenerate (its
+  index below ``min_observability`` times the part's best camera's) is dropped too, but never one
+  of the ``keep_observant`` (3) most observant: with the paper's three cameras the ordering alone
+  decides, with more (a camera looking along a limb, say) the degenerate extra views go.
+
+The tracker passes the resulting (B, C, P) mask to :func:`~torchtrack.matching.match_points`: a
+camera's contour points can only be matched to nodes of the parts that selected it.
 """
 
 from __future__ import annotations
@@ -19,33 +26,61 @@ import torch
 __all__ = ["CameraSelector", "select_cameras", "part_contours", "motion_observability"]
 
 
-def part_contours(appearance, node_part: torch.Tensor, n_parts: int) -> tuple[torch.Tensor, torch.Tensor]:
+def part_contours(
+    appearance, node_part: torch.Tensor, n_parts: int, *, bins: int | None = 64
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Each part's occluding-contour nodes in every camera, ordered into closed polylines.
 
+    Args:
+        appearance: an :class:`~torchtrack.appearance.Appearance`.
+        node_part: (N,) part of every node.
+        n_parts: P.
+        bins: thin each part's band of contour nodes to its outermost node in each of ``bins``
+            angular sectors (:func:`~torchtrack.observability.outline_by_angle`), slot ``s`` holding
+            sector ``s`` (an empty sector, a hidden stretch of the outline, is an invalid slot);
+            ``None`` keeps every contour node, ordered by angle, valid nodes first.
+
     Returns:
-        points: (B, C, P, K, 2) pixels, and mask: (B, C, P, K) (valid nodes first).
+        points: (B, C, P, K, 2) pixels, and mask: (B, C, P, K); K is ``bins``, or the largest number of
+        contour nodes of a part in a camera.
     """
-    from torchtrack.observability import order_contour
+    from torchtrack.observability import order_contour, outline_by_angle
 
     B, C, N, _ = appearance.uv.shape
+    dev = appearance.uv.device
+    node_part = node_part.to(dev)
     counts = torch.bincount(node_part, minlength=n_parts)
-    K = int(counts.max()) if N else 0
-    pts = appearance.uv.new_zeros(B, C, n_parts, K, 2)
-    mask = torch.zeros(B, C, n_parts, K, dtype=torch.bool, device=appearance.uv.device)
-    for p in range(n_parts):
-        idx = torch.nonzero(node_part == p).flatten()
-        pts[:, :, p, : len(idx)] = appearance.uv[:, :, idx]
-        mask[:, :, p, : len(idx)] = appearance.contour[:, :, idx]
+    Kp = int(counts.max()) if N else 0
+    # (P, Kp) node indices of every part
+    perm = torch.argsort(node_part, stable=True)
+    start = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(Kp, device=dev)
+    idx = perm[(start[:, None] + slot[None]).clamp(max=max(N - 1, 0))]  # beyond a part's count: masked
+    mask = appearance.contour[:, :, idx] & (slot[None] < counts[:, None])  # (B, C, P, Kp)
+    K = int(mask.sum(-1).max()) if mask.numel() else 0
+    first = torch.argsort((~mask).to(torch.int8), dim=-1, stable=True)[..., :K]  # contour nodes first
+    mask = torch.gather(mask, -1, first)
+    nodes = torch.gather(idx.expand(B, C, -1, -1), -1, first)  # (B, C, P, K)
+    flat = (torch.arange(B * C, device=dev).view(B, C, 1, 1) * N + nodes).reshape(-1)
+    pts = appearance.uv.reshape(B * C * N, 2).index_select(0, flat).view(B, C, n_parts, K, 2)
+    if bins is not None:
+        return outline_by_angle(pts, mask, bins=bins, compact=False)
     return order_contour(pts, mask)
 
 
-def motion_observability(current, predicted, node_part: torch.Tensor, n_parts: int) -> torch.Tensor:
-    """(B, C, P) observability index of the motion from the ``current`` to the ``predicted`` appearance."""
+def motion_observability(
+    current, predicted, node_part: torch.Tensor, n_parts: int, *, bins: int | None = 64
+) -> torch.Tensor:
+    """(B, C, P) observability index of the motion from the ``current`` to the ``predicted`` appearance.
+
+    ``bins``: see :func:`part_contours`; with sectors, hidden stretches of an outline (empty
+    sectors) are gaps that no quad bridges.
+    """
     from torchtrack.observability import observability_index
 
-    cur, cur_mask = part_contours(current, node_part, n_parts)
-    pred, pred_mask = part_contours(predicted, node_part, n_parts)
-    return observability_index(cur, pred, cur_mask, pred_mask)
+    cur, cur_mask = part_contours(current, node_part, n_parts, bins=bins)
+    pred, pred_mask = part_contours(predicted, node_part, n_parts, bins=bins)
+    return observability_index(cur, pred, cur_mask, pred_mask, gaps=bins is not None)
 
 
 def select_cameras(
@@ -54,46 +89,120 @@ def select_cameras(
     *,
     visibility: torch.Tensor | None = None,
     observability: torch.Tensor | None = None,
+    min_observability: float = 0.0,
+    keep_observant: int = 3,
 ) -> torch.Tensor:
     """The cameras selected by every part.
 
     Args:
-        appearance: the :class:`~torchtrack.appearance.Appearance` of the predicted state.
+        appearance: the :class:`~torchtrack.appearance.Appearance` of the predicted state (only its
+            ``part_visibility`` is read, when ``visibility`` is not given).
         settings: :class:`~torchtrack.config.SelectionSettings`.
         visibility: (B, C, P) visibility indices (default: the appearance's coarse node-count index).
-        observability: (B, C, P) observability indices; used by ``"active"`` to order the visible
-            cameras (without it they are ordered by visibility).
+        observability: (B, C, P) observability indices; ``"active"`` orders the visible cameras by it
+            (without it, by visibility) and keeps the best ``max_cameras``.
+        min_observability: ``"active"`` also drops a visible camera whose observability is below this
+            fraction of the part's most observant visible camera (a degenerate view of the predicted
+            motion). 0 keeps them all.
+        keep_observant: this many of a part's most observant visible cameras are never dropped as
+            degenerate (the paper's three orthogonal views; with fewer, depth along a view is weakly
+            constrained, and the ablation shows dropping one of three cameras costs accuracy).
 
     Returns:
         (B, C, P) bool: ``mask[b, c, p]`` when part p takes forces from camera c.
+
+    Example:
+        >>> from torchtrack.config import SelectionSettings
+        >>> vi = torch.tensor([[[0.9], [0.1], [0.8], [0.7]]])  # (B, C, P) = (1, 4, 1)
+        >>> oi = torch.tensor([[[30.0], [90.0], [60.0], [2.0]]])
+        >>> s = SelectionSettings(method="active", max_cameras=2)
+        >>> select_cameras(None, s, visibility=vi, observability=oi)[0, :, 0].tolist()
+        [True, False, True, False]
     """
     vi = appearance.part_visibility if visibility is None else visibility  # (B, C, P)
     if settings.method == "all":
         return torch.ones_like(vi, dtype=torch.bool)
     visible = vi >= settings.min_visibility
+    active = settings.method == "active" and observability is not None
+    if active and min_observability > 0:
+        oi = torch.where(visible, observability.to(vi.dtype), torch.full_like(vi, -1.0))
+        best = oi.amax(1, keepdim=True)
+        rank = torch.argsort(torch.argsort(-oi, dim=1, stable=True), dim=1)
+        visible = visible & ((oi >= min_observability * best) | (rank < keep_observant))
     C = vi.shape[1]
     m = min(settings.max_cameras, C)
     if m < C:
-        score = vi if settings.method == "visible" or observability is None else observability
-        score = torch.where(visible, score.to(vi.dtype), torch.full_like(vi, -1.0))
-        rank = torch.argsort(torch.argsort(-score, dim=1), dim=1)  # 0 = best
+        score = observability.to(vi.dtype) if active else vi
+        score = torch.where(visible, score, torch.full_like(vi, -1.0))
+        rank = torch.argsort(torch.argsort(-score, dim=1, stable=True), dim=1)  # 0 = best
         visible = visible & (rank < m)
     return visible
 
 
 class CameraSelector:
-    """SelectCameras for one model and rig, with what it keeps between frames (mesh tensors).
+    """SelectCameras for one model and rig, with what it keeps between frames.
+
+    ``"active"`` computes the visibility index with the hard part-box raster
+    (:func:`~torchtrack.raster.bbox_visibility`: ``grid x grid`` samples over each part's projected
+    box, on meshes decimated to ``max_faces_per_part``, built once) and the observability index of
+    the motion from the last updated state's appearance to the predicted one, on part outlines
+    thinned to ``bins`` angular sectors. ``"visible"`` and ``"all"`` use the appearance's node-count
+    visibility and cost nothing.
 
     Args:
         model: the :class:`~torchtrack.model.BodyModel`.
         cameras: the :class:`~torchtrack.camera.Cameras` of the rig.
         settings: :class:`~torchtrack.config.SelectionSettings`.
         root: (4, 4) or (B, 4, 4) root pose.
+        grid: samples per side of each part's box (default: the settings' ``raster_grid`` if they have
+            one, else 32).
+        max_faces_per_part: mesh decimation of the visibility raster.
+        bins: angular sectors of the outlines of the observability index.
+        min_observability: see :func:`select_cameras` (default: the settings' ``min_observability``
+            if they have one, else 0.2).
+        keep_observant: see :func:`select_cameras` (default: the settings' ``keep_observant`` if they
+            have one, else 3; with three cameras or fewer nothing is dropped as degenerate).
     """
 
-    def __init__(self, model, cameras, settings, root: torch.Tensor) -> None:
+    def __init__(
+        self,
+        model,
+        cameras,
+        settings,
+        root: torch.Tensor,
+        *,
+        grid: int | None = None,
+        max_faces_per_part: int = 1000,
+        bins: int = 64,
+        min_observability: float | None = None,
+        keep_observant: int | None = None,
+    ) -> None:
         self.model, self.cameras, self.settings, self.root = model, cameras, settings, root
+        self.grid = int(settings.raster_grid if grid is None else grid)
+        if min_observability is None:
+            min_observability = settings.min_observability
+        if keep_observant is None:
+            keep_observant = settings.keep_observant
+        self.min_observability, self.keep_observant = float(min_observability), int(keep_observant)
+        self.max_faces_per_part, self.bins = max_faces_per_part, bins
         self._meshes = None
+
+    @property
+    def meshes(self):
+        """The decimated part meshes (:class:`~torchtrack.raster.PartMeshes`), built on first use."""
+        if self._meshes is None:
+            from torchtrack.raster import part_meshes_tensors
+
+            self._meshes = part_meshes_tensors(self.model, self.max_faces_per_part)
+        return self._meshes
+
+    def visibility(self, q: torch.Tensor) -> torch.Tensor:
+        """(B, C, P) visibility indices of the model posed at ``q: (B, D)`` (part-box raster)."""
+        from torchtrack.raster import model_visibility
+
+        with torch.no_grad():
+            r = model_visibility(self.model, self.cameras, q, self.root, meshes=self.meshes, grid=self.grid)
+        return r.index.to(q.dtype)
 
     def __call__(self, predicted, q: torch.Tensor, current=None):
         """The cameras each part takes forces from, with the indices behind the choice.
@@ -109,16 +218,11 @@ class CameraSelector:
         sel = self.settings
         if sel.method != "active":
             return select_cameras(predicted, sel), predicted.part_visibility, None
-        from torchtrack.raster import RasterSettings, model_visibility, part_meshes_tensors
-
-        if self._meshes is None:
-            self._meshes = part_meshes_tensors(self.model, 1000)
-        with torch.no_grad():
-            vi = model_visibility(
-                self.model, self.cameras, q, self.root, meshes=self._meshes,
-                settings=RasterSettings(sigma_px=max(0.5, 0.5 / sel.raster_scale), raster_scale=sel.raster_scale),
-            ).index.to(q.dtype)
+        vi = self.visibility(q)
         oi = None
         if current is not None and current.uv.shape[0] == q.shape[0]:
-            oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1])
-        return select_cameras(predicted, sel, visibility=vi, observability=oi), vi, oi
+            with torch.no_grad():
+                oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1], bins=self.bins)
+        mask = select_cameras(predicted, sel, visibility=vi, observability=oi, min_observability=self.min_observability,
+                              keep_observant=self.keep_observant)  # fmt: skip
+        return mask, vi, oi
