@@ -31,7 +31,8 @@ def _case(session: str, batch: int, threads: int, device: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         outs = [Path(tmp) / f"r{b}" for b in range(batch)]
         t0 = time.perf_counter()
-        info = track_sessions([session] * batch, outs, cfg, device=device)[0]
+        # copies of one session, but each with its own evidence, as B different sessions would have
+        info = track_sessions([session] * batch, outs, cfg, device=device, share_evidence=False)[0]
         wall = time.perf_counter() - t0
     return {
         "batch": batch,
