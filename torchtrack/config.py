@@ -86,6 +86,8 @@ class EvidenceSettings:
         smoothness_px: smoothing length of the closed contour curve, pixels.
         ctrl_spacing_px: control-point spacing of the contour curve, pixels.
         contour_spacing_px: arc-length spacing of the contour samples z, pixels.
+        workers: threads extracting the cameras' evidence in parallel (1: in the tracking thread). The
+            results do not depend on it.
     """
 
     k_sigma: float = field(default=4.0, metadata=_range(0.0, 100.0, lo_open=True))
@@ -100,6 +102,7 @@ class EvidenceSettings:
     smoothness_px: float = field(default=2.0, metadata=_range(0.0, 1000.0))
     ctrl_spacing_px: float = field(default=3.0, metadata=_range(0.25, 100.0))
     contour_spacing_px: float = field(default=3.0, metadata=_range(0.25, 50.0))
+    workers: int = field(default=2, metadata=_range(1, 64))
 
     def evidence_config(self):
         """The :class:`~torchtrack.evidence.EvidenceConfig` these settings describe."""

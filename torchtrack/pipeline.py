@@ -240,6 +240,7 @@ def track_sessions(
             bar.update(1)
     finally:
         source.close()
+        tracker.close()
         bar.close()
         if logger is not None:
             logger.close()

@@ -238,6 +238,17 @@ class Tracker:
         self.last_appearance: Appearance | None = None  # at the last updated state (the "current" contour)
         self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
         self.selector = CameraSelector(model, self.cameras, self.config.selection, self.root)
+        self._pool = None
+        if ev.workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=ev.workers, thread_name_prefix="evidence")
+
+    def close(self) -> None:
+        """Stop the evidence threads (the tracker still works afterwards, in one thread)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     # -- the paper's procedures ------------------------------------------------------------------
     def predict(self, state: EKFState) -> EKFState:
@@ -276,6 +287,7 @@ class Tracker:
         notes: list[list[str]] = [[] for _ in range(B)]
         self.last_silhouettes = {}
         roi = appearance.roi.cpu().numpy()
+        jobs = []
         for c in range(C):
             name = self.cameras.names[c]
             for s, ev_config, members in self.evidence_groups:
@@ -295,17 +307,27 @@ class Tracker:
                     continue
                 box = roi[seen, c]
                 union = (int(box[:, 0].min()), int(box[:, 1].min()), int(box[:, 2].max()), int(box[:, 3].max()))
-                e = extract_evidence(
-                    img, self.backgrounds[s][c], self.K[c], union, ev_config, undistort=self._undistorter(c)
-                )
-                if e.empty:
-                    for b in seen:
-                        notes[b].append(f"{name}: empty silhouette")
-                    continue
-                found = {"z": e.z, "normal": e.normals_2d, "k": e.k_z, "weight": e.weights}
+                jobs.append((c, seen, (img, self.backgrounds[s][c], self.K[c], union, ev_config, self._undistorter(c))))
+
+        def extract(args):
+            img, background, K, box, config, undistort = args
+            return extract_evidence(img, background, K, box, config, undistort=undistort)
+
+        # the cameras' images are independent: extract them in parallel threads (torch and numpy release
+        # the GIL), each result in its own slot, so the outcome does not depend on the thread count
+        if self._pool is not None and len(jobs) > 1:
+            found = list(self._pool.map(extract, [job[2] for job in jobs]))
+        else:
+            found = [extract(job[2]) for job in jobs]
+        for (c, seen, _), e in zip(jobs, found):
+            if e.empty:
                 for b in seen:
-                    rows[b][c] = found
-                    self.last_silhouettes[(b, c)] = e.silhouette
+                    notes[b].append(f"{self.cameras.names[c]}: empty silhouette")
+                continue
+            row = {"z": e.z, "normal": e.normals_2d, "k": e.k_z, "weight": e.weights}
+            for b in seen:
+                rows[b][c] = row
+                self.last_silhouettes[(b, c)] = e.silhouette
         dtype, device = self.model.nodes_local.dtype, self.model.nodes_local.device
         return ContourObservations.stack(rows, dtype=dtype, device=device), notes
 
