@@ -166,15 +166,16 @@ def test_bad_run_requests_fail_before_any_work(small, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("protocol", "frames", "mean_mm", "max_mm"),
-    [("groove", 120, 6.0, 25.0), ("twoarm", 120, 6.0, 15.0)],
+    ("protocol", "frames", "mean_mm", "std_mm", "max_mm"),
+    [("groove", 120, 1.5, 1.0, 5.0), ("twoarm", 120, 3.0, 2.0, 15.0)],
 )
-def test_full_protocols(protocol, frames, mean_mm, max_mm, tmp_path):
+def test_full_protocols(protocol, frames, mean_mm, std_mm, max_mm, tmp_path):
     """The full-size sessions of the closing notes (640x480, noise 2, shape error 3 mm): no lost
-    frame, and the right fingertip within bounds a little above today's 4.6 mm means."""
+    frame, and the right fingertip within the tracking-core targets (groove: mean <= 1.5 mm,
+    std <= 1 mm; twoarm: mean <= 3 mm, max <= 15 mm)."""
     session = synthesize(protocol, tmp_path / protocol, frames=frames, progress=False)
     out = tmp_path / "result"
     info = track_sessions([session], [out], QUIET)[0]
     assert info["frame_counts"]["lost"] == 0 and info["frame_counts"]["predicted"] == 0
     tip = evaluate(session, out).link("r_fingertip")
-    assert tip.mean_mm < mean_mm and tip.max_mm < max_mm, tip
+    assert tip.mean_mm <= mean_mm and tip.std_mm <= std_mm and tip.max_mm <= max_mm, tip
