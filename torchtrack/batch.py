@@ -293,7 +293,7 @@ def _track(members: Sequence[tuple[str, str, str]], options: BatchOptions) -> st
     return None
 
 
-def _write_eval(session_dir: str, out: str) -> None:
+def _write_evaluation(session_dir: str, out: str) -> None:
     from torchtrack.evaluate import evaluate
     from torchtrack.io.results import atomic_write_text
 
@@ -337,7 +337,7 @@ def track_group(members: Sequence[tuple[str, str, str]], options: BatchOptions) 
                 errors[m[0]] = _track([m], options)
     for rel, sdir, out in members:
         if errors[rel] is None:
-            _write_eval(sdir, out)
+            _write_evaluation(sdir, out)
     return list(errors.items())
 
 
