@@ -421,6 +421,12 @@ def test_huber_update_reaches_robust_map_solution():
     torch.testing.assert_close(per[1], v[1], rtol=0, atol=0)
     with pytest.raises(ValueError):
         huber_variance(e, v, 0.0)
+    # the reweighting moves the estimate, not the statistics: NIS and gate decisions are the plain ones
+    gate = float(iterated_update(u_pred, P_pred, measure_out, iterations=1).nis.median())  # gates about half
+    robust1 = iterated_update(u_pred, P_pred, measure_out, iterations=1, huber=c, gate_chi2=gate)
+    plain1 = iterated_update(u_pred, P_pred, measure_out, iterations=1, gate_chi2=gate)
+    torch.testing.assert_close(robust1.nis, plain1.nis, rtol=0, atol=0)
+    assert torch.equal(robust1.gated, plain1.gated) and bool(robust1.gated.any())
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -564,8 +570,10 @@ def test_autocast_is_disabled():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         res = ekf_update(u, P, e, G, r)
         u2, P2 = ekf_predict(u, P, *discretize(0.1, 3, dtype=torch.float32))
-    assert res.u.dtype == res.P.dtype == u2.dtype == P2.dtype == torch.float32
+        it = iterated_update(u, P, lambda x: (e, G, r, None), iterations=2, huber=1.5)
+    assert res.u.dtype == res.P.dtype == u2.dtype == P2.dtype == it.u.dtype == torch.float32
     assert_close(res.u, ekf_update(u, P, e, G, r).u)
+    assert_close(it.u, iterated_update(u, P, lambda x: (e, G, r, None), iterations=2, huber=1.5).u)
 
 
 def test_device_fixture_path(device):

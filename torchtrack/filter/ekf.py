@@ -559,7 +559,9 @@ def _gate_tensor(gate_chi2, B: int, like: torch.Tensor) -> torch.Tensor | None:
     return g.reshape(-1, 1) if g.ndim == 1 else g
 
 
-def _update(u, P, residual, G, r_var, mask, gate_chi2, block, form, iterations=1) -> UpdateResult:
+def _update(u, P, residual, G, r_var, mask, gate_chi2, block, form, iterations=1, r_gain=None) -> UpdateResult:
+    """The update; ``r_gain`` (default ``r_var``) are the variances of the gain, ``r_var`` those of
+    the NIS and the gate (the two differ under robust reweighting)."""
     B, N = _state_dims(u, P)
     M, valid = _check_measurements(B, N, u, residual, G, r_var, mask, block)
     e = torch.where(valid, residual, torch.zeros_like(residual))
@@ -570,6 +572,8 @@ def _update(u, P, residual, G, r_var, mask, gate_chi2, block, form, iterations=1
     gate = _gate_tensor(gate_chi2, B, u)
     gated = valid & (nis > gate) if gate is not None else torch.zeros_like(valid)
     used = valid & ~gated
+    if r_gain is not None:
+        r = torch.where(valid, r_gain, torch.ones_like(r_gain))
     u_new, P_new, d2 = _gain_update(u, P, e, Gv, r, used, form)
     d = torch.sqrt(torch.where(d2 > 0, d2, torch.ones_like(d2))) * (d2 > 0)
     return UpdateResult(
@@ -763,7 +767,6 @@ def apply_joint_limits(
 # ----------------------------------------------------------------------------------------------------------
 # iterated EKF
 # ----------------------------------------------------------------------------------------------------------
-@_no_autocast
 def huber_variance(residual: torch.Tensor, r_var: torch.Tensor, c: float) -> torch.Tensor:
     """Row variances reweighted by Huber's weight: ``r_var / min(1, c / |residual / sqrt(r_var)|)``.
 
@@ -778,6 +781,7 @@ def huber_variance(residual: torch.Tensor, r_var: torch.Tensor, c: float) -> tor
     return r_var * torch.clamp(z / c, min=1.0)
 
 
+@_no_autocast
 def iterated_update(
     u_pred: torch.Tensor,
     P_pred: torch.Tensor,
@@ -816,8 +820,9 @@ def iterated_update(
         huber: robust threshold ``c`` in standard deviations, a float or ``(B,)`` (None: plain least
             squares). Every
             linearisation reweights its rows by Huber's ``w = min(1, c / |e / sigma|)`` of its residual
-            ``e`` (``r_var / w``): iteratively reweighted least squares, which keeps the quadratic cost
-            for inliers and bounds the pull of a wrong match or a local shape error.
+            ``e`` (``r_var / w``) in the gain: iteratively reweighted least squares, which keeps the
+            quadratic cost for inliers and bounds the pull of a wrong match or a local shape error. The
+            gate and the NIS use the unweighted variances.
 
     Returns:
         :class:`UpdateResult` of the last linearisation (``innovation`` is its pseudo-innovation).
@@ -841,9 +846,9 @@ def iterated_update(
             mask = torch.ones(residual.shape, dtype=torch.bool, device=residual.device)
         valid_g = torch.where(mask.unsqueeze(-1), G, torch.zeros((), dtype=G.dtype, device=G.device))
         pseudo = residual - (valid_g @ (u_pred - u_i).unsqueeze(-1)).squeeze(-1)
-        if huber is not None:
-            r_var = huber_variance(residual, r_var, huber)
-        res = _update(u_pred, P_pred, pseudo, G, r_var, mask, gate_chi2, block, form, iterations=it + 1)
+        # the gate and the NIS keep the measurement variances: reweighting only bounds the pull of a row
+        r_gain = huber_variance(residual, r_var, huber) if huber is not None else None
+        res = _update(u_pred, P_pred, pseudo, G, r_var, mask, gate_chi2, block, form, iterations=it + 1, r_gain=r_gain)
         u_next = _clamp_mean(res.u, lo, hi)[0] if limited else res.u
         step = (u_next - u_i).abs().max() if tol is not None else None
         last = it == iterations - 1 or (tol is not None and float(step) <= tol)
