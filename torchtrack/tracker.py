@@ -335,11 +335,14 @@ class Tracker:
         """``uv (N, 2) -> undistorted uv`` for camera ``c``, or None when it has no distortion."""
         return self._undistort[c]
 
-    def match_and_measure(self, obs: ContourObservations, camera_mask: torch.Tensor, predicted: Appearance):
+    def match_and_measure(
+        self, obs: ContourObservations, camera_mask: torch.Tensor, predicted: Appearance, q_pred: torch.Tensor
+    ):
         """MatchAndMeasure as the filter's measurement function ``u -> (residual, G, r_var, mask)``.
 
         Each call re-projects the model at ``u`` (keeping the visibility and contour masks of the
-        predicted appearance) and re-matches (iterated EKF); the last matches are kept in
+        ``predicted`` appearance, computed at ``q_pred``) and re-matches (iterated EKF); the first
+        call, at the prediction itself, takes that appearance as it is. The last matches are kept in
         ``self.last_matches``.
         """
         m = self.config.matching
@@ -347,7 +350,8 @@ class Tracker:
         D = self.model.n_dof
 
         def measure(u: torch.Tensor):
-            app = self.synthesize_appearance(u[:, D:], reuse=predicted)
+            at_prediction = u.shape == (q_pred.shape[0], 2 * D) and torch.equal(u[:, D:], q_pred)
+            app = predicted if at_prediction else self.synthesize_appearance(u[:, D:], reuse=predicted)
             matches = match_points(
                 obs, app, self.model.node_part, self.model.part_epsilon, camera_mask=camera_mask,
                 eps_scale=self.eps_scale, max_distance_px=self.max_distance_px,
@@ -418,7 +422,7 @@ class Tracker:
             with clock("evidence"):
                 obs, notes = self.observe(frames(k), appearance)
             with clock("match_update"):
-                measure = self.match_and_measure(obs, camera_mask, appearance)
+                measure = self.match_and_measure(obs, camera_mask, appearance, predicted.q)
                 state, update, status, mean_nis = self.accept(predicted, obs, measure, appearance, notes)
             D = self.model.n_dof
             yield FrameReport(
