@@ -83,3 +83,15 @@ def test_default_config_file_matches_the_code():
     from torchtrack.config import TrackerConfig, load_config
 
     assert load_config(Path(__file__).parents[1] / "configs" / "default.toml") == TrackerConfig()
+
+
+def test_retired_keys_load_and_threads_do_not_count_as_settings():
+    from torchtrack.config import TrackerConfig, config_from_dict, config_to_dict, result_settings
+
+    cfg = config_from_dict({"selection": {"raster_scale": 0.25, "min_visibility": 0.3}})  # an older config
+    assert cfg.selection.min_visibility == 0.3
+    a = config_to_dict(TrackerConfig())
+    b = config_to_dict(TrackerConfig().replace(evidence={"workers": 1}, output={"progress": False}))
+    c = config_to_dict(TrackerConfig().replace(evidence={"k_sigma": 5.0}))
+    assert a != b and result_settings(a) == result_settings(b)
+    assert result_settings(a) != result_settings(c)

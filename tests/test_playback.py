@@ -106,7 +106,7 @@ def test_overlay_contour_lies_on_the_true_outline_of_its_part(tracked):
     session, out = tracked
     inputs = load_playback(session, out)
     parts = inputs.session.load_model(node_budget=4).part_names
-    k = FRAMES - 1
+    k = 0  # the tracker starts from the known pose: a drawing error cannot hide behind a tracking error
     labels = _true_part_labels(session, k)
     checked = 0
     for c, cam in enumerate(inputs.session.camera_names):

@@ -46,7 +46,7 @@ class OccluderPoints:
             v = np.asarray(mesh.vertices, dtype=np.float64)
             axes = np.linalg.svd(v - v.mean(0), full_matrices=False)[2] if len(v) >= 3 else np.eye(3)
             extent = np.sort(np.ptp(v @ axes.T, axis=0))[::-1] if len(v) else np.zeros(3)
-            half.append(0.5 * float(extent[1]) if len(extent) > 1 else 0.0)
+            half.append(0.5 * float(extent[1]))
             c = np.asarray(mesh.triangles_center, dtype=np.float64)
             s = np.concatenate([v, c], 0)
             if len(s) > max_per_part:  # deterministic thinning

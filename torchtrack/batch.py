@@ -162,17 +162,17 @@ def _plain(obj: Any) -> Any:
 
 def _mismatch(info: dict, options: BatchOptions) -> str | None:
     """Why finished results do not answer this run's settings, or ``None`` when they do."""
-    from torchtrack.config import config_to_dict
+    from torchtrack.config import config_to_dict, result_settings
 
-    want = _plain(config_to_dict(options.config))
+    want = result_settings(_plain(config_to_dict(options.config)))
     have = info.get("config")
     if not isinstance(have, dict):
         return "its run.json records no config"
+    have = result_settings(have)
     for group in sorted(set(want) | set(have)):
         a, b = want.get(group, {}), have.get(group, {})
+        a, b = (a if isinstance(a, dict) else {}), (b if isinstance(b, dict) else {})
         for key in sorted(set(a) | set(b)):
-            if group == "output":  # progress bar and TensorBoard logs: not the results
-                continue
             if a.get(key) != b.get(key):
                 return f"made with [{group}] {key} = {b.get(key)!r}, this run has {a.get(key)!r}"
     if info.get("dtype", options.dtype) != options.dtype:

@@ -28,6 +28,7 @@ __all__ = [
     "TrackerConfig",
     "load_config",
     "config_to_dict",
+    "result_settings",
 ]
 
 
@@ -239,8 +240,15 @@ def _check_value(f: dataclasses.Field, value: Any, where: str, source) -> Any:
     return value
 
 
+#: Keys of earlier versions, still accepted (and ignored) so that their configs and results load.
+RETIRED_KEYS = {("selection", "raster_scale"): "replaced by raster_grid"}
+
+
 def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> TrackerConfig:
-    """Build a validated :class:`TrackerConfig` from nested dicts (the TOML tables)."""
+    """Build a validated :class:`TrackerConfig` from nested dicts (the TOML tables).
+
+    The keys of :data:`RETIRED_KEYS` are accepted and ignored.
+    """
     groups = {f.name: f for f in fields(TrackerConfig)}
     kwargs = {}
     for group, values in data.items():
@@ -254,6 +262,8 @@ def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> 
         for key, value in values.items():
             if not isinstance(key, str):
                 raise ConfigError(source, f"bad key {key!r} in [{group}]")
+            if (group, key) in RETIRED_KEYS:
+                continue
             if key not in known:
                 raise ConfigError(source, f"unknown key '{key}' in [{group}] (known: {', '.join(known)})")
             checked[key] = _check_value(known[key], value, f"[{group}] {key}", source)
@@ -277,3 +287,18 @@ def load_config(path: str | Path | None) -> TrackerConfig:
 def config_to_dict(cfg: TrackerConfig) -> dict[str, dict[str, Any]]:
     """Nested plain dicts, ready for ``tomli_w.dumps`` or JSON."""
     return {f.name: dataclasses.asdict(getattr(cfg, f.name)) for f in fields(cfg)}
+
+
+def result_settings(config: dict[str, Any]) -> dict[str, Any]:
+    """A config as nested dicts (:func:`config_to_dict`, or as ``run.json`` records it) without the
+    settings that cannot change a run's results: the ``[output]`` table (progress bar, TensorBoard
+    logs) and ``[evidence] workers`` (threads). Two runs with equal result settings are
+    interchangeable, which is what resuming a batch or a sweep checks."""
+    out: dict[str, Any] = {}
+    for group, table in config.items():
+        if group == "output":
+            continue
+        if group == "evidence" and isinstance(table, dict):
+            table = {k: v for k, v in table.items() if k != "workers"}
+        out[group] = table
+    return out

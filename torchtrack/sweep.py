@@ -546,8 +546,10 @@ def _prepare_synthetic(spec: SweepSpec, out: Path, log: Callable[[str], None]) -
 
 
 def _same_settings(a: dict, b: dict) -> bool:
-    """Configs equal outside [output] (progress bars and logging do not change results)."""
-    return {k: v for k, v in a.items() if k != "output"} == {k: v for k, v in b.items() if k != "output"}
+    """Configs equal in every setting that can change results (:func:`~torchtrack.config.result_settings`)."""
+    from torchtrack.config import result_settings
+
+    return result_settings(a) == result_settings(b)
 
 
 def run_sweep(

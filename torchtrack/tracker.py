@@ -205,7 +205,7 @@ class Tracker:
         self.gate_chi2 = _per_batch(self.configs, "filter", "gate_chi2", like)
         self.lost_nis = _per_batch(self.configs, "filter", "lost_nis", like)
         self.lost_support = [cfg.filter.lost_support for cfg in self.configs]
-        self.huber = _per_batch(self.configs, "filter", "huber", like) if hasattr(self.config.filter, "huber") else None
+        self.huber = _per_batch(self.configs, "filter", "huber", like)
         self.eps_scale = _per_batch(self.configs, "matching", "eps_scale", like)
         self.max_distance_px = _per_batch(self.configs, "matching", "max_distance_px", like)
         ev = self.config.evidence
@@ -227,7 +227,6 @@ class Tracker:
             if bool((self.cameras.dist[c] != 0).any()):
                 one = self.cameras.subset([c]).to(device="cpu", dtype=torch.float32)
                 self._undistort[c] = lambda uv, cam=one: cam.undistort_pixels(uv[None].to(torch.float32))[0].to(uv)
-        self.evidence_config = ev.evidence_config()
         # the evidence is extracted once per (source, evidence settings): its batch elements share it
         groups: dict[tuple, list[int]] = {}
         for b, cfg in enumerate(self.configs):
@@ -238,14 +237,11 @@ class Tracker:
         self.last_appearance: Appearance | None = None  # at the last updated state (the "current" contour)
         self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
         self.selector = CameraSelector(model, self.cameras, self.config.selection, self.root)
-        self._pool = None
-        if ev.workers > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(max_workers=ev.workers, thread_name_prefix="evidence")
+        self._workers = ev.workers
+        self._pool = None  # the evidence threads, started on first use
 
     def close(self) -> None:
-        """Stop the evidence threads (the tracker still works afterwards, in one thread)."""
+        """Stop the evidence threads (a later :meth:`observe` starts them again)."""
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
@@ -315,7 +311,11 @@ class Tracker:
 
         # the cameras' images are independent: extract them in parallel threads (torch and numpy release
         # the GIL), each result in its own slot, so the outcome does not depend on the thread count
-        if self._pool is not None and len(jobs) > 1:
+        if self._workers > 1 and len(jobs) > 1:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(max_workers=self._workers, thread_name_prefix="evidence")
             found = list(self._pool.map(extract, [job[2] for job in jobs]))
         else:
             found = [extract(job[2]) for job in jobs]
