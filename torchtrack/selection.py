@@ -154,14 +154,12 @@ class CameraSelector:
         cameras: the :class:`~torchtrack.camera.Cameras` of the rig.
         settings: :class:`~torchtrack.config.SelectionSettings`.
         root: (4, 4) or (B, 4, 4) root pose.
-        grid: samples per side of each part's box (default: the settings' ``raster_grid`` if they have
-            one, else 32).
+        grid: samples per side of each part's box (default: the settings' ``raster_grid``).
         max_faces_per_part: mesh decimation of the visibility raster.
         bins: angular sectors of the outlines of the observability index.
-        min_observability: see :func:`select_cameras` (default: the settings' ``min_observability``
-            if they have one, else 0.2).
-        keep_observant: see :func:`select_cameras` (default: the settings' ``keep_observant`` if they
-            have one, else 3; with three cameras or fewer nothing is dropped as degenerate).
+        min_observability: see :func:`select_cameras` (default: the settings' ``min_observability``).
+        keep_observant: see :func:`select_cameras` (default: the settings' ``keep_observant``; with
+            that many cameras or fewer nothing is dropped as degenerate).
     """
 
     def __init__(
