@@ -338,3 +338,12 @@ def test_body_model_loads(model):
     ref = fk(chain_of(model), {})
     for i, link in enumerate(body.link_names):
         np.testing.assert_allclose(poses[0, i].numpy(), ref[link], atol=1e-9)
+
+
+def test_landmark_links():
+    from torchtrack.model import read_urdf
+
+    upper = read_urdf(urdf_of("upper_body"), allow_outside=True)
+    assert set(upper.landmark_links) == {"r_fingertip", "l_fingertip", "chin"}
+    head = read_urdf(urdf_of("head_neck"), allow_outside=True)
+    assert "chin" in head.landmark_links and not any(head.link(n).visuals for n in head.landmark_links)

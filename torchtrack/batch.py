@@ -512,8 +512,7 @@ def _landmarks(session_dir: Path) -> list[str] | None:
         urdf = read_urdf(session_dir / urdf_rel, root=os.path.realpath(session_dir), allow_outside=True)
     except Exception:  # noqa: BLE001 - the summary then averages over every link
         return None
-    names = [j.child for j in urdf.joints if j.is_fixed and not urdf.link(j.child).visuals]
-    return names or None
+    return list(urdf.landmark_links) or None
 
 
 def _accuracy(session_dir: Path, out: Path) -> tuple[dict[str, float | None], str | None]:

@@ -208,14 +208,12 @@ def load_playback(session_dir: str | os.PathLike, result_dir: str | os.PathLike)
 
 
 def landmark_links(description) -> tuple[str, ...]:
-    """The model's landmark links: children of fixed joints that are no joint's parent (URDF order).
+    """The model's landmark links (:attr:`~torchtrack.model.urdf.UrdfDescription.landmark_links`).
 
     Args:
         description: a :class:`~torchtrack.model.urdf.UrdfDescription` (``session.urdf``).
     """
-    parents = {j.parent for j in description.joints}
-    fixed_children = {j.child for j in description.joints if j.is_fixed}
-    return tuple(n for n in description.link_names if n in fixed_children and n not in parents)
+    return description.landmark_links
 
 
 # ----------------------------------------------------------------------------------------

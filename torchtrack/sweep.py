@@ -369,10 +369,8 @@ def plan_runs(settings: Sequence[Setting], n_sessions: int, max_batch: int | Non
 
 # ---------------------------------------------------------------------------------------------- metrics
 def _landmarks(session) -> list[str]:
-    """Links without geometry on fixed joints (fingertips, the chin); all links when there are none."""
-    visual = {link.name for link in session.urdf.links if link.visuals}
-    marks = [j.child for j in session.urdf.joints if j.type == "fixed" and j.child not in visual]
-    return marks or [link.name for link in session.urdf.links]
+    """The model's landmark links (fingertips, the chin); all links when there are none."""
+    return list(session.urdf.landmark_links or session.urdf.link_names)
 
 
 def _session_metrics(session_dir: Path, result_dir: Path, landmarks: list[str]) -> dict[str, float]:

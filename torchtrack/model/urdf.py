@@ -165,6 +165,16 @@ class UrdfDescription:
         """Non-fixed joints, URDF order."""
         return tuple(j.name for j in self.joints if not j.is_fixed)
 
+    @property
+    def landmark_links(self) -> tuple[str, ...]:
+        """Landmarks (a fingertip, the chin): links without geometry on fixed joints, carrying no
+        further joint, in URDF order."""
+        parents = {j.parent for j in self.joints}
+        marks = {j.child for j in self.joints if j.is_fixed}
+        return tuple(
+            link.name for link in self.links if link.name in marks and link.name not in parents and not link.visuals
+        )
+
     def link(self, name: str) -> UrdfLink:
         for link in self.links:
             if link.name == name:
