@@ -230,6 +230,15 @@ def test_results_made_with_other_settings_are_an_error(grouped, archive, tmp_pat
     assert "iterations" in capsys.readouterr().err
 
 
+def test_results_over_another_frame_range_are_an_error(grouped, archive, tmp_path, capsys):
+    out = tmp_path / "results"
+    shutil.copytree(grouped, out)  # whole sessions (4 frames)
+    capsys.readouterr()
+    assert _batch(archive, out, "--frames", "0", "2") == 2
+    assert "frames 0..4" in capsys.readouterr().err
+    assert _batch(archive, out) == 1  # the same range: kept (1: the archive holds a broken session)
+
+
 def test_a_second_batch_on_the_same_root_is_refused(archive, tmp_path, capsys):
     import fcntl
 

@@ -160,8 +160,11 @@ def _plain(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
-def _mismatch(info: dict, options: BatchOptions) -> str | None:
-    """Why finished results do not answer this run's settings, or ``None`` when they do."""
+def _mismatch(info: dict, options: BatchOptions, n_frames: int | None = None) -> str | None:
+    """Why finished results do not answer this run's settings, or ``None`` when they do.
+
+    ``n_frames``: the session's frame count, the end of the range when the run asks for no range.
+    """
     from torchtrack.config import config_to_dict, result_settings
 
     want = result_settings(_plain(config_to_dict(options.config)))
@@ -179,8 +182,8 @@ def _mismatch(info: dict, options: BatchOptions) -> str | None:
         return f"made with dtype {info.get('dtype')}, this run has {options.dtype}"
     frames = [f.get("frame") for f in info["frames"] if isinstance(f, dict)]
     if frames:
-        start = 0 if options.frames is None else options.frames[0]
-        if frames[0] != start or (options.frames is not None and frames[-1] >= options.frames[1]):
+        start, end = (0, n_frames) if options.frames is None else options.frames
+        if frames[0] != start or (end is not None and frames[-1] + 1 != end):
             return f"made over frames {frames[0]}..{frames[-1] + 1}, this run asks for another range"
     return None
 
@@ -234,7 +237,11 @@ def _plan(archive: Path, root: Path, options: BatchOptions, batch_size: int) -> 
         sessions.append((rel, sdir, out))
         info = _read_run(out)
         if info is not None:
-            problem = _mismatch(info, options)
+            try:
+                n_frames = open_session(sdir, allow_outside_meshes=allow).n_frames
+            except Exception:  # noqa: BLE001 - a session gone bad since: its finished results stand
+                n_frames = None
+            problem = _mismatch(info, options, n_frames)
             if problem:
                 mismatched.append((out, problem))
             done.add(rel)
