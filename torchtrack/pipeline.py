@@ -201,12 +201,11 @@ def track_sessions(
     backgrounds = [
         [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
     ]
-    uniform = all(c == config for c in configs)
+    # equal configs take the tracker's unbatched paths: per-batch settings become tensors only where they differ
     tracker = Tracker(
-        model, cameras, config if uniform else configs, first.fps, root, backgrounds, sources=sources,
-        share_evidence=share_evidence,
+        model, cameras, configs, first.fps, root, backgrounds, sources=sources, share_evidence=share_evidence
     )
-    u0, P0 = initial_state(model, q0, config if uniform else configs)
+    u0, P0 = initial_state(model, q0, configs)
     for o in out_dirs:
         o.mkdir(parents=True, exist_ok=True)
         if overwrite and (o / "tb").is_dir():

@@ -86,7 +86,7 @@ def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
     return configs[0]
 
 
-def _per_batch(configs: Sequence[TrackerConfig] | None, group: str, key: str, like: torch.Tensor, *, square=False):
+def _per_batch(configs: Sequence[TrackerConfig], group: str, key: str, like: torch.Tensor, *, square=False):
     """One setting over the batch: a float when every element has the same value (the unbatched code
     path), else a (B,) tensor in the dtype and on the device of ``like``."""
     values = [getattr(getattr(cfg, group), key) for cfg in configs]
@@ -177,16 +177,15 @@ class Tracker:
         dtype, device = model.nodes_local.dtype, model.nodes_local.device
         self.cameras = cameras.to(device=device, dtype=dtype)
         n_sources = len(backgrounds)
-        configs = None if isinstance(config, TrackerConfig) else list(config)
         if sources is None:
             sources = list(range(n_sources))
         self.sources = [int(s) for s in sources]
         if any(not 0 <= s < n_sources for s in self.sources):
             raise ValueError(f"sources must index the {n_sources} rows of backgrounds, got {self.sources}")
-        if configs is not None and len(configs) != len(self.sources):
-            raise ValueError(f"{len(configs)} configs for {len(self.sources)} batch elements")
-        self.config = shared_config(configs) if configs is not None else config
-        self.configs = configs if configs is not None else [config] * len(self.sources)
+        self.configs = [config] * len(self.sources) if isinstance(config, TrackerConfig) else list(config)
+        if len(self.configs) != len(self.sources):
+            raise ValueError(f"{len(self.configs)} configs for {len(self.sources)} batch elements")
+        self.config = shared_config(self.configs)
         self.fps = float(fps)
         self.root = root.to(device=device, dtype=dtype)
         self.occluders = OccluderPoints.from_model(model)
@@ -205,7 +204,11 @@ class Tracker:
         self.gate_chi2 = _per_batch(self.configs, "filter", "gate_chi2", like)
         self.lost_nis = _per_batch(self.configs, "filter", "lost_nis", like)
         self.lost_support = [cfg.filter.lost_support for cfg in self.configs]
-        self.huber = _per_batch(self.configs, "filter", "huber", like)
+        # Huber thresholds for the update: None when no element reweights, 0 (plain least squares) as infinity
+        huber = _per_batch(self.configs, "filter", "huber", like)
+        if torch.is_tensor(huber):
+            huber = torch.where(huber > 0, huber, torch.full_like(huber, float("inf")))
+        self.huber = huber if torch.is_tensor(huber) or huber > 0 else None
         self.eps_scale = _per_batch(self.configs, "matching", "eps_scale", like)
         self.max_distance_px = _per_batch(self.configs, "matching", "max_distance_px", like)
         ev = self.config.evidence
@@ -390,15 +393,9 @@ class Tracker:
 
     def state_update(self, predicted: EKFState, measure) -> UpdateResult:
         """StateUpdate: iterated EKF update with Mahalanobis gating and joint limits."""
-        f = self.config.filter
-        robust = {}
-        if isinstance(self.huber, float) and self.huber > 0:
-            robust["huber"] = self.huber
-        elif torch.is_tensor(self.huber):  # per element; 0 (plain least squares) as an infinite threshold
-            robust["huber"] = torch.where(self.huber > 0, self.huber, torch.full_like(self.huber, float("inf")))
         return iterated_update(
-            predicted.u, predicted.P, measure, iterations=f.iterations, gate_chi2=self.gate_chi2,
-            lower=self.model.lower, upper=self.model.upper, **robust,
+            predicted.u, predicted.P, measure, iterations=self.config.filter.iterations, gate_chi2=self.gate_chi2,
+            lower=self.model.lower, upper=self.model.upper, huber=self.huber,
         )
 
     # -- the loop ----------------------------------------------------------------------------------
