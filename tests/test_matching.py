@@ -155,3 +155,63 @@ def test_end_on_cylinder_hides_its_far_rims(scene):
     side = app.n_cam[0, 0, :, 2].abs() < 0.5
     deep = side & (app.depth[0, 0] > near + 2 * R)
     assert int(deep.sum()) > 100 and not bool(app.visible[0, 0][deep].any())  # all behind the near cap
+
+
+def _match_by_loops(obs, app, node_part, eps, camera_mask, max_distance):
+    """The nearest candidate by the definition, one point at a time (float64)."""
+    B, C, S = obs.mask.shape
+    node = torch.zeros(B, C, S, dtype=torch.long)
+    valid = torch.zeros(B, C, S, dtype=torch.bool)
+    for b in range(B):
+        for c in range(C):
+            for s in range(S):
+                if not obs.mask[b, c, s]:
+                    continue
+                best, arg = float("inf"), 0
+                for i in range(app.uv.shape[2]):
+                    part = int(node_part[i])
+                    if not (app.contour[b, c, i] and camera_mask[b, c, part]):
+                        continue
+                    if float(obs.k[b, c, s] @ app.n_cam[b, c, i]) < float(eps[part]):
+                        continue
+                    d = float((obs.z[b, c, s] - app.uv[b, c, i]).norm())
+                    if d < best:
+                        best, arg = d, i
+                if best <= max_distance:
+                    node[b, c, s], valid[b, c, s] = arg, True
+    return node, valid
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_match_points_agrees_with_a_loop_over_candidates(dtype):
+    from types import SimpleNamespace
+
+    g = torch.Generator().manual_seed(3)
+    B, C, S, N, P = 2, 2, 25, 60, 3
+    unit = lambda t: t / t.norm(dim=-1, keepdim=True)  # noqa: E731
+    app = SimpleNamespace(
+        uv=(300 + 40 * torch.rand(B, C, N, 2, generator=g, dtype=torch.float64)),
+        n_cam=unit(torch.randn(B, C, N, 3, generator=g, dtype=torch.float64)),
+        contour=torch.rand(B, C, N, generator=g) > 0.3,
+    )
+    obs = ContourObservations(
+        z=300 + 40 * torch.rand(B, C, S, 2, generator=g, dtype=torch.float64),
+        normal=unit(torch.randn(B, C, S, 2, generator=g, dtype=torch.float64)),
+        k=unit(torch.randn(B, C, S, 3, generator=g, dtype=torch.float64)),
+        weight=torch.ones(B, C, S, dtype=torch.float64),
+        mask=torch.rand(B, C, S, generator=g) > 0.1,
+    )
+    node_part = torch.randint(0, P, (N,), generator=g)
+    eps = torch.tensor([-0.2, 0.0, 0.3], dtype=torch.float64)
+    camera_mask = torch.rand(B, C, P, generator=g) > 0.2
+    ref_node, ref_valid = _match_by_loops(obs, app, node_part, eps, camera_mask, 8.0)
+    def cast(ns):
+        return type(ns)(**{k: v.to(dtype) if v.is_floating_point() else v for k, v in vars(ns).items()})
+
+    m = match_points(cast(obs), cast(app), node_part, eps, camera_mask=camera_mask, max_distance_px=8.0, chunk=1)
+    assert ref_valid.any() and not ref_valid.all()
+    assert torch.equal(m.valid, ref_valid)
+    assert torch.equal(m.node[ref_valid], ref_node[ref_valid])
+    exact = (obs.z - torch.gather(app.uv, 2, ref_node.unsqueeze(-1).expand(B, C, S, 2))).norm(dim=-1)
+    atol = 1e-3 if dtype == torch.float32 else 1e-9
+    assert torch.allclose(m.distance[ref_valid].double(), exact[ref_valid], atol=atol)

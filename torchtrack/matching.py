@@ -124,30 +124,34 @@ def match_points(
     cand = appearance.contour  # (B, C, N)
     if camera_mask is not None:
         cand = cand & camera_mask[:, :, node_part]
-    # only occluding-contour candidates enter the distance matrices: gather them, padded
-    n_cand = cand.sum(-1)
-    Nc = max(int(n_cand.max()) if cand.numel() else 0, 1)
-    order = torch.sort(cand.to(torch.int8), dim=-1, descending=True, stable=True).indices[..., :Nc]
-    ok_c = torch.gather(cand, 2, order)  # (B, C, Nc)
-    uv_c = torch.gather(appearance.uv, 2, order.unsqueeze(-1).expand(B, C, Nc, 2))
-    n_c = torch.gather(appearance.n_cam, 2, order.unsqueeze(-1).expand(B, C, Nc, 3))
-    if eps.ndim == 1:
-        eps_c = eps[order]  # (B, C, Nc)
-    else:
-        eps_c = torch.gather(eps.unsqueeze(1).expand(B, C, -1), 2, order)
-    inf = torch.tensor(float("inf"), dtype=obs.z.dtype, device=obs.z.device)
-    nodes, dists = [], []
-    for b0 in range(0, B, chunk):
-        sl = slice(b0, b0 + chunk)
-        dot = torch.einsum("bcsk,bcnk->bcsn", obs.k[sl], n_c[sl])
-        ok = (dot >= eps_c[sl].unsqueeze(2)) & ok_c[sl].unsqueeze(2) & obs.mask[sl].unsqueeze(3)
-        d2 = torch.cdist(obs.z[sl].flatten(0, 1), uv_c[sl].flatten(0, 1)).view(-1, C, S, Nc)
-        d2 = torch.where(ok, d2, inf)
-        best, idx = d2.min(dim=3)
-        nodes.append(torch.gather(order[sl], 2, idx))
-        dists.append(best)
-    node = torch.cat(nodes, 0)
-    distance = torch.cat(dists, 0)
+    node = torch.zeros(B, C, S, dtype=torch.long, device=obs.z.device)
+    distance = torch.full((B, C, S), float("inf"), dtype=obs.z.dtype, device=obs.z.device)
+    big = 1e30  # added to the score of the candidates that fail n . k_z >= epsilon_i
+    # per camera and chunk of batch elements, only that camera's occluding-contour candidates enter the
+    # (S, Nc) score matrices: gathered in node order, padded with candidates that pass no test. The
+    # score is |u|^2 - 2 z . u (the squared distance less |z|^2, as one batched matmul, in coordinates
+    # centred on the contour), plus ``big`` where the theorem's test fails: arithmetic, which is several
+    # times faster on the CPU than masking these matrices.
+    for c in range(C):
+        for b0 in range(0, B, chunk):
+            sl = slice(b0, b0 + chunk)
+            cand_c = cand[sl, c]  # (b, N)
+            Nc = int(cand_c.sum(-1).max()) if cand_c.numel() else 0
+            if Nc == 0:
+                continue
+            order = torch.sort(cand_c.to(torch.int8), dim=-1, descending=True, stable=True).indices[:, :Nc]
+            uv_c = torch.gather(appearance.uv[sl, c], 1, order.unsqueeze(-1).expand(-1, Nc, 2))
+            n_c = torch.gather(appearance.n_cam[sl, c], 1, order.unsqueeze(-1).expand(-1, Nc, 3))
+            eps_c = eps[order] if eps.ndim == 1 else torch.gather(eps[sl], 1, order)
+            eps_c = torch.where(torch.gather(cand_c, 1, order), eps_c, 2.0)  # padding: n . k_z >= 2 never holds
+            centre = uv_c.mean(1, keepdim=True)
+            z_c, u_c = obs.z[sl, c] - centre, uv_c - centre
+            score = torch.baddbmm((u_c * u_c).sum(-1).unsqueeze(1), z_c, u_c.transpose(1, 2), alpha=-2.0)
+            fails = torch.sign(eps_c.unsqueeze(1) - obs.k[sl, c] @ n_c.transpose(1, 2)).clamp_(min=0.0)
+            best, idx = score.add_(fails, alpha=big).min(dim=2)
+            d = (best + (z_c * z_c).sum(-1)).clamp_(min=0.0).sqrt_()
+            node[sl, c] = torch.gather(order, 1, idx)
+            distance[sl, c] = torch.where(best < 0.5 * big, d, float("inf"))
     if torch.is_tensor(max_distance_px) and max_distance_px.ndim > 0:
         max_distance_px = max_distance_px.to(distance).reshape(-1, 1, 1).expand(B, 1, 1)
     valid = obs.mask & (distance <= max_distance_px)
