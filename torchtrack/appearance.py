@@ -201,27 +201,24 @@ def synthesize_appearance(
     zbuf, zraw = zbuf.view(B, C, P, -1), zraw.view(B, C, P, -1)
 
     node_part = model.node_part
+    own_part = F.one_hot(node_part, P).T.to(torch.bool).view(1, 1, P, N)  # (1, 1, P, N)
+    inf = float("inf")
 
-    def nearest_two(buf):
-        """Per cell: depth and part of the nearest part, and the depth of the second nearest."""
-        d0, p0 = buf.min(dim=2)
-        d1 = buf.scatter(2, p0.unsqueeze(2), float("inf")).min(dim=2).values if P > 1 else torch.full_like(d0, inf)
-        return d0, p0, d1
+    def depths_at(buf, idx):
+        """(B, C, P, N): every part's depth in the cells ``idx`` (B, C, N) of ``buf`` (B, C, P, cells)."""
+        return torch.gather(buf, 3, idx.unsqueeze(2).expand(B, C, P, N))
 
-    def other_part_depth(idx, part, two):
-        """Depth of the nearest part other than ``part`` in cells ``idx``. idx: (B, C, N)."""
-        d0, p0, d1 = two
-        g = lambda t: torch.gather(t, 2, idx)  # noqa: E731
-        return torch.where(g(p0) == part, g(d1), g(d0))
+    def other_part_depth(per_part):
+        """(B, C, N): the depth of the nearest part other than the node's own, from :func:`depths_at`."""
+        return per_part.masked_fill(own_part, inf).amin(2)
 
     node_idx, node_ok = cells(uv)
-    inf = float("inf")
-    other = other_part_depth(node_idx, node_part.view(1, 1, N), nearest_two(zbuf))
-    hidden = other < depth - occlusion_tol
+    at_node = depths_at(zbuf, node_idx)
+    hidden = other_part_depth(at_node) < depth - occlusion_tol
     # self-occlusion: the part's own surface far in front of the node (a forearm seen end-on, behind
     # its hand). The front of a part lies at most about its half width in front of its rim, so a node
     # more than 1.5 half widths behind its part's front is hidden.
-    own_front = torch.gather(zbuf.flatten(2), 2, node_part.view(1, 1, N) * zbuf.shape[-1] + node_idx)
+    own_front = torch.gather(at_node, 2, node_part.view(1, 1, 1, N).expand(B, C, 1, N)).squeeze(2)
     self_tol = torch.clamp(1.5 * occluders.half_width.to(depth)[node_part], min=occlusion_tol)
     hidden = hidden | (own_front < depth - self_tol)
     visible = inside & node_ok & ~hidden
@@ -231,7 +228,7 @@ def synthesize_appearance(
     n2d = n_cam[..., :2]
     n2d = n2d / (n2d * n2d).sum(-1, keepdim=True).sqrt().clamp_min(1e-6)
     probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
-    probe_other = other_part_depth(probe_idx, node_part.view(1, 1, N), nearest_two(zraw))
+    probe_other = other_part_depth(depths_at(zraw, probe_idx))
     covered_outside = probe_ok & torch.isfinite(probe_other)
     # the part itself may cover the outside too: a forearm seen end-on has rim nodes all round its
     # length, and only the outermost ring lies on the outline (probed a cell further: the part's
