@@ -80,6 +80,8 @@ class Appearance:
         part_visibility: (B, C, P) fraction of each part's camera-facing nodes that are not hidden
             (a coarse visibility index).
         roi: (B, C, 4) integer boxes (x0, y0, x1, y1), inclusive-exclusive, around the projected model.
+        inner_contour: (B, C, N) visible nodes on their part's occluding contour in front of another
+            part (an internal occluding contour, inside the silhouette), or None where not computed.
     """
 
     x: torch.Tensor
@@ -92,6 +94,7 @@ class Appearance:
     contour: torch.Tensor
     part_visibility: torch.Tensor
     roi: torch.Tensor
+    inner_contour: torch.Tensor | None = None
 
 
 def _splat_depth(cell_idx: torch.Tensor, depth: torch.Tensor, part: torch.Tensor, n_parts: int, hw: tuple):
@@ -135,6 +138,8 @@ def synthesize_appearance(
     contour_cos: float = 0.35,
     outline_probe_px: float = 4.0,
     roi_margin_px: int = 40,
+    inner_gap: float = 0.1,
+    inner_cos: float = 0.15,
     reuse: Appearance | None = None,
 ) -> Appearance:
     """Project the model for states ``q`` into every camera and find its occluding contours.
@@ -150,6 +155,11 @@ def synthesize_appearance(
         contour_cos: nodes with |n . ray| below this are occluding-contour candidates.
         outline_probe_px: distance along the outward image normal probed for covering parts, pixels.
         roi_margin_px: margin of the region of interest around the projected model, pixels.
+        inner_gap: a rim node is on an internal occluding contour when the part just outside its rim
+            lies at least this far behind it, metres (nearer, as where a forearm meets its upper arm,
+            the two surfaces blend and show no edge).
+        inner_cos: internal-contour nodes have |n . ray| below this (nearer the exact rim than
+            ``contour_cos``: their own image position is searched, not matched).
         reuse: an appearance computed at a nearby state (the prediction) whose visibility, contour
             and region masks are kept: only positions, normals and Jacobians are recomputed. The
             iterated update uses this between its linearisations.
@@ -168,7 +178,10 @@ def synthesize_appearance(
     depth = Xc[..., 2]
     n_cam = torch.einsum("cij,bnj->bcni", cameras.R.to(n), n)
     if reuse is not None:
-        return Appearance(x, n, J, uv, depth, n_cam, reuse.visible, reuse.contour, reuse.part_visibility, reuse.roi)
+        return Appearance(
+            x, n, J, uv, depth, n_cam, reuse.visible, reuse.contour, reuse.part_visibility, reuse.roi,
+            reuse.inner_contour,
+        )
     # (a * a).sum().sqrt() rather than .norm(): far faster on these strided einsum outputs on the CPU
     ray = Xc / (Xc * Xc).sum(-1, keepdim=True).sqrt().clamp_min(torch.finfo(x.dtype).eps)
     cos = (n_cam * ray).sum(-1)  # (B, C, N)
@@ -229,14 +242,23 @@ def synthesize_appearance(
     n2d = n2d / (n2d * n2d).sum(-1, keepdim=True).sqrt().clamp_min(1e-6)
     probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
     probe_other = other_part_depth(depths_at(zraw, probe_idx))
-    covered_outside = probe_ok & torch.isfinite(probe_other)
+    other_outside = probe_ok & torch.isfinite(probe_other)
+    covered_outside = other_outside
     # the part itself may cover the outside too: a forearm seen end-on has rim nodes all round its
     # length, and only the outermost ring lies on the outline (probed a cell further: the part's
     # own samples reach its outline)
     self_idx, self_ok = cells(uv + (outline_probe_px + cell_px) * n2d)
     own = torch.gather(zraw.flatten(2), 2, node_part.view(1, 1, N) * zraw.shape[-1] + self_idx)
-    covered_outside = covered_outside | (self_ok & torch.isfinite(own))
+    own_outside = self_ok & torch.isfinite(own)
+    covered_outside = covered_outside | own_outside
     contour = visible & on_rim & ~covered_outside
+    # an internal occluding contour: near the exact rim, with another part behind it just outside,
+    # and not its own part (already at the nearer probe)
+    own_near = torch.gather(zraw.flatten(2), 2, node_part.view(1, 1, N) * zraw.shape[-1] + probe_idx)
+    inner_contour = (
+        visible & (cos.abs() < inner_cos) & ~own_outside & ~(probe_ok & torch.isfinite(own_near))
+        & other_outside & (probe_other > depth + inner_gap)
+    )
 
     # --- coarse visibility index per part -----------------------------------------------------
     facing = inside & (cos < 0)
@@ -255,4 +277,4 @@ def synthesize_appearance(
     x0y0 = torch.where(any_in, (lo - roi_margin_px).floor().clamp(min=0), torch.zeros_like(lo))
     x1y1 = torch.where(any_in, torch.minimum((hi + roi_margin_px + 1).ceil(), size), torch.zeros_like(hi))
     roi = torch.cat([x0y0, x1y1], -1).long()
-    return Appearance(x, n, J, uv, depth, n_cam, visible, contour, part_visibility, roi)
+    return Appearance(x, n, J, uv, depth, n_cam, visible, contour, part_visibility, roi, inner_contour)

@@ -127,12 +127,24 @@ class MatchingSettings:
         occlusion_tol_m: depth tolerance of the node visibility test, metres.
         rim_correction: subtract the sagitta of a matched node's offset from the exact rim (from the
             local surface radius and n . k_z) from its residual.
+        inner_contours: also measure internal occluding contours (a part's rim in front of another part,
+            inside the silhouette): the strongest intensity step along each predicted rim node's image
+            normal (greyscale frames only; sessions of precomputed masks have none).
+        inner_search_px: how far along the normal an internal contour is searched, pixels.
+        inner_min_step: weakest intensity step accepted as an internal contour, grey levels in [0, 1]
+            per pixel.
+        inner_weight: weight of an internal-contour measurement relative to an outline one (its variance
+            is meas_std_px^2 / inner_weight).
     """
 
     eps_scale: float = field(default=1.0, metadata=_range(0.0, 2.0))
     max_distance_px: float = field(default=20.0, metadata=_range(0.0, 1e4, lo_open=True))
     occlusion_tol_m: float = field(default=0.03, metadata=_range(0.0, 10.0))
     rim_correction: bool = True
+    inner_contours: bool = True
+    inner_search_px: float = field(default=3.0, metadata=_range(0.0, 50.0, lo_open=True))
+    inner_min_step: float = field(default=0.03, metadata=_range(0.0, 1.0))
+    inner_weight: float = field(default=0.5, metadata=_range(0.0, 1.0, lo_open=True))
 
 
 @dataclass(frozen=True)

@@ -87,6 +87,19 @@ class Matches:
     f_3d: torch.Tensor
     distance: torch.Tensor
 
+    @classmethod
+    def fixed(cls, obs: ContourObservations, node: torch.Tensor, appearance) -> Matches:
+        """The matches of observations whose nodes are already known (points found from their nodes,
+        such as internal occluding contours): node (B, C, S), valid where ``obs.mask``."""
+        B, C, S = node.shape
+        valid = obs.mask
+        uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))
+        n_m = torch.gather(appearance.n_cam, 2, node.unsqueeze(-1).expand(B, C, S, 3))
+        f_im = torch.where(valid.unsqueeze(-1), obs.z - uv_m, torch.zeros_like(uv_m))
+        f_3d = torch.where(valid.unsqueeze(-1), n_m - obs.k, torch.zeros_like(n_m))
+        distance = torch.where(valid, f_im.square().sum(-1).sqrt(), torch.zeros_like(valid, dtype=uv_m.dtype))
+        return cls(node, valid, f_im, f_3d, distance)
+
 
 def match_points(
     obs: ContourObservations,

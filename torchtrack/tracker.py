@@ -96,6 +96,19 @@ def _per_batch(configs: Sequence[TrackerConfig], group: str, key: str, like: tor
     return torch.tensor(values, dtype=like.dtype, device=like.device)
 
 
+@dataclass(frozen=True)
+class InnerContours:
+    """Internal occluding contours found from their nodes (:meth:`Tracker.observe_inner`).
+
+    Attributes:
+        obs: the contour points (B, C, S), their normals (the nodes' image normals) and k_z.
+        node: (B, C, S) the node that found each point (0 where ``obs.mask`` is False).
+    """
+
+    obs: ContourObservations
+    node: torch.Tensor
+
+
 @dataclass
 class FrameReport:
     """What happened at one frame, for every batch element.
@@ -224,6 +237,7 @@ class Tracker:
             ]
             for row in backgrounds
         ]
+        self._has_images = [any(bg is not None for bg in row) for row in backgrounds]  # else precomputed masks
         self.K = self.cameras.K.to(device="cpu", dtype=torch.float32)  # image evidence runs on the CPU
         self._undistort = [None] * len(self.cameras)
         for c in range(len(self.cameras)):
@@ -334,19 +348,80 @@ class Tracker:
         dtype, device = self.model.nodes_local.dtype, self.model.nodes_local.device
         return ContourObservations.stack(rows, dtype=dtype, device=device), notes
 
+    def observe_inner(self, images, appearance: Appearance, camera_mask: torch.Tensor) -> InnerContours | None:
+        """Internal occluding contours: for every predicted rim node in front of another part (whose
+        part selected the camera), the strongest intensity step along its image normal.
+
+        Returns:
+            the contour points with the nodes that found them, or None where the config turns them off
+            or no element found any.
+        """
+        from torchtrack.evidence.curve import contour_plane_normals
+        from torchtrack.evidence.edges import search_along_normals
+
+        m = self.config.matching
+        if not m.inner_contours or appearance.inner_contour is None:
+            return None
+        B, C, N = appearance.inner_contour.shape
+        wanted = (appearance.inner_contour & camera_mask[:, :, self.model.node_part]).cpu()
+        rows: list[list[dict | None]] = [[None] * C for _ in range(B)]
+        found_nodes: dict[tuple[int, int], torch.Tensor] = {}
+        uv_all = appearance.uv.detach().to(device="cpu", dtype=torch.float32)
+        n_all = appearance.n_cam.detach()[..., :2].to(device="cpu", dtype=torch.float32)
+        for b in range(B):
+            s = self.sources[b]
+            if not self._has_images[s]:
+                continue
+            for c in range(C):
+                img = images[s][c]
+                idx = torch.nonzero(wanted[b, c]).flatten()
+                if isinstance(img, str) or idx.numel() == 0:
+                    continue
+                img = torch.as_tensor(img, dtype=torch.float32)
+                if img.ndim == 3:  # colour: the luminance
+                    img = (0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2]) if img.shape[0] == 3 else img[0]
+                n2 = n_all[b, c, idx]
+                n2 = n2 / (n2 * n2).sum(-1, keepdim=True).sqrt().clamp_min(1e-6)
+                z, _, ok = search_along_normals(
+                    img, uv_all[b, c, idx], n2, radius_px=m.inner_search_px, min_step=m.inner_min_step
+                )
+                if not bool(ok.any()):
+                    continue
+                z, n2 = z[ok], n2[ok]
+                tangent = torch.stack([n2[:, 1], -n2[:, 0]], -1)  # outward normal (-t_y, t_x) = n2
+                k = contour_plane_normals(z, tangent, self.K[c], outward=n2, undistort=self._undistorter(c))
+                rows[b][c] = {"z": z, "normal": n2, "k": k, "weight": torch.full((len(z),), m.inner_weight)}
+                found_nodes[(b, c)] = idx[ok]
+        if not found_nodes:
+            return None
+        dtype, device = self.model.nodes_local.dtype, self.model.nodes_local.device
+        obs = ContourObservations.stack(rows, dtype=dtype, device=device)
+        node = torch.zeros(obs.mask.shape, dtype=torch.long)
+        for (b, c), idx in found_nodes.items():
+            node[b, c, : len(idx)] = idx
+        return InnerContours(obs, node.to(device))
+
     def _undistorter(self, c: int):
         """``uv (N, 2) -> undistorted uv`` for camera ``c``, or None when it has no distortion."""
         return self._undistort[c]
 
     def match_and_measure(
-        self, obs: ContourObservations, camera_mask: torch.Tensor, predicted: Appearance, q_pred: torch.Tensor
+        self,
+        obs: ContourObservations,
+        camera_mask: torch.Tensor,
+        predicted: Appearance,
+        q_pred: torch.Tensor,
+        images=None,
     ):
         """MatchAndMeasure as the filter's measurement function ``u -> (residual, G, r_var, mask)``.
 
         Each call re-projects the model at ``u`` (keeping the visibility and contour masks of the
         ``predicted`` appearance, computed at ``q_pred``) and re-matches (iterated EKF); the first
-        call, at the prediction itself, takes that appearance as it is. The last matches are kept in
-        ``self.last_matches``.
+        call, at the prediction itself, takes that appearance as it is. Given the frame's ``images``,
+        the later calls also measure the internal occluding contours (:meth:`observe_inner`), searched
+        from the nodes at ``u``: from the second linearisation on, the search starts from an estimate
+        already corrected by the outlines, nearer the edges than the prediction. The last outline
+        matches are kept in ``self.last_matches``.
         """
         m = self.config.matching
         var = self.meas_var if isinstance(self.meas_var, float) else self.meas_var.unsqueeze(-1)  # float or (B, 1)
@@ -360,9 +435,14 @@ class Tracker:
                 eps_scale=self.eps_scale, max_distance_px=self.max_distance_px,
                 chunk=1,  # one element at a time: its (C, S, Nc) temporaries stay in cache (faster for B > 1)
             )
-            residual, G, weight, mask = contour_measurements(
-                obs, matches, app, self.cameras, self.model.node_radius if m.rim_correction else None
-            )
+            radius = self.model.node_radius if m.rim_correction else None
+            residual, G, weight, mask = contour_measurements(obs, matches, app, self.cameras, radius)
+            inner = None if at_prediction or images is None else self.observe_inner(images, app, camera_mask)
+            if inner is not None:
+                rows = contour_measurements(
+                    inner.obs, Matches.fixed(inner.obs, inner.node, app), app, self.cameras, radius
+                )
+                residual, G, weight, mask = (torch.cat(pair, 1) for pair in zip((residual, G, weight, mask), rows))
             r_var = var / weight.clamp_min(1e-3)
             self.last_matches = matches
             return residual, G, r_var, mask
@@ -417,9 +497,10 @@ class Tracker:
             with clock("select"):
                 camera_mask, visibility, observability = self.select_cameras(appearance, predicted.q)
             with clock("evidence"):
-                obs, notes = self.observe(frames(k), appearance)
+                images = frames(k)
+                obs, notes = self.observe(images, appearance)
             with clock("match_update"):
-                measure = self.match_and_measure(obs, camera_mask, appearance, predicted.q)
+                measure = self.match_and_measure(obs, camera_mask, appearance, predicted.q, images)
                 state, update, status, mean_nis = self.accept(predicted, obs, measure, appearance, notes)
             D = self.model.n_dof
             yield FrameReport(
