@@ -155,6 +155,35 @@ def test_small_components_and_morphology():
     assert torch.equal(mask, expect)
 
 
+def test_components_and_hysteresis_match_pixel_labelling():
+    """The run-based component removal and the sparse Canny hysteresis agree with ndimage.label."""
+    from torchtrack.evidence.contour import _hysteresis
+    from torchtrack.evidence.silhouette import remove_small_components
+
+    g = torch.Generator().manual_seed(4)
+    eight = np.ones((3, 3), dtype=bool)
+    for t in range(40):
+        h, w = 5 + t % 17, 3 + (7 * t) % 23
+        m = torch.rand(h, w, generator=g) < (0.2, 0.5, 0.7, 0.9)[t % 4]
+        lab, n = ndimage.label(m.numpy(), structure=eight)
+        areas = np.bincount(lab.ravel(), minlength=n + 1)
+        areas[0] = 0
+        keep = areas >= max(3.0, 0.3 * areas.max())
+        keep[0] = False
+        assert torch.equal(remove_small_components(m, 0.3, 3), torch.from_numpy(keep[lab]))
+        # hysteresis on a band of random pixels: weak components that contain a strong pixel
+        band = np.flatnonzero(torch.rand(h * w, generator=g).numpy() < 0.8)
+        weak = torch.rand(band.size, generator=g).numpy() < 0.6
+        strong = weak & (torch.rand(band.size, generator=g).numpy() < 0.2)
+        wmap = np.zeros(h * w, dtype=bool)
+        wmap[band[weak]] = True
+        lab, n = ndimage.label(wmap.reshape(h, w), structure=eight)
+        good = np.zeros(n + 1, dtype=bool)
+        good[lab.ravel()[band[strong]]] = True
+        good[0] = False
+        assert np.array_equal(_hysteresis(band, weak, strong, w), np.flatnonzero(good[lab.ravel()]))
+
+
 def test_roi_equals_full_frame():
     frame, bg, _ = scene(ellipse(81.2, 60.4, 40.0, 25.0, 0.4), 128, 160, seed=5)
     model = BackgroundModel.from_images(bg)

@@ -130,8 +130,9 @@ class EvidenceConfig:
         if self.canny_method not in ("band", "kornia"):
             raise ConfigError(None, f"evidence.canny_method: 'band' or 'kornia', not {self.canny_method!r}")
         if not 0 < self.canny_low <= self.canny_high:
-            raise ConfigError(None, f"evidence: need 0 < canny_low <= canny_high, got {self.canny_low}, "
-                              f"{self.canny_high}")
+            raise ConfigError(
+                None, f"evidence: need 0 < canny_low <= canny_high, got {self.canny_low}, {self.canny_high}"
+            )
 
     @classmethod
     def from_dict(cls, d: dict) -> EvidenceConfig:
@@ -224,8 +225,13 @@ def extract_evidence(
     h, w = x.shape[-2:]
     region = clip_roi(None, w, h) if roi is None else pad_roi(clip_roi(roi, w, h), cfg.roi_pad, w, h)
     diff, mask = subtract_background(
-        x, background_model, region, clean=cfg.clean, min_area_fraction=cfg.min_area_fraction,
-        min_area_px=cfg.min_area_px, trim_half_contrast=cfg.trim_half_contrast,
+        x,
+        background_model,
+        region,
+        clean=cfg.clean,
+        min_area_fraction=cfg.min_area_fraction,
+        min_area_px=cfg.min_area_px,
+        trim_half_contrast=cfg.trim_half_contrast,
     )
     dtype, dev = diff.dtype, diff.device
     outer, holes = trace_contours(mask, region, min_points=cfg.min_contour_points, dtype=dtype)
@@ -234,8 +240,14 @@ def extract_evidence(
     def _empty() -> CameraEvidence:
         z2 = torch.zeros(0, 2, dtype=dtype, device=dev)
         return CameraEvidence(
-            silhouette=mask, diff=diff, roi=region, z=z2, tangents=z2.clone(), normals_2d=z2.clone(),
-            k_z=torch.zeros(0, 3, dtype=dtype, device=dev), weights=torch.zeros(0, dtype=dtype, device=dev),
+            silhouette=mask,
+            diff=diff,
+            roi=region,
+            z=z2,
+            tangents=z2.clone(),
+            normals_2d=z2.clone(),
+            k_z=torch.zeros(0, 3, dtype=dtype, device=dev),
+            weights=torch.zeros(0, dtype=dtype, device=dev),
             contour_id=torch.zeros(0, dtype=torch.long, device=dev),
         )
 
@@ -250,25 +262,42 @@ def extract_evidence(
     edges = None
     if cfg.use_canny:
         edges = canny_on_outline(
-            x, mask, region, low_threshold=cfg.canny_low, high_threshold=cfg.canny_high,
-            sigma=cfg.canny_sigma, tolerance_px=cfg.canny_tolerance_px, mkldnn=cfg.canny_mkldnn,
+            x,
+            mask,
+            region,
+            low_threshold=cfg.canny_low,
+            high_threshold=cfg.canny_high,
+            sigma=cfg.canny_sigma,
+            tolerance_px=cfg.canny_tolerance_px,
+            mkldnn=cfg.canny_mkldnn,
             method=cfg.canny_method,
         )[y0:y1, x0:x1]
     threshold = background_model.threshold if cfg.min_contrast is None else cfg.min_contrast
     K = K.to(dtype)
+    # every point is refined on its own profile: all contours go through one call
+    polys = torch.cat([poly for poly, _ in contours])
+    normals = torch.cat([contour_normals_2d(poly, cfg.normal_window)[1] for poly, _ in contours])
+    refined_all, wts_all = refine_subpixel(
+        polys,
+        normals,
+        signed,
+        threshold,
+        background=bg_crop,
+        radius=cfg.refine_radius,
+        step=cfg.refine_step,
+        edges=edges,
+        support_px=cfg.canny_tolerance_px,
+        unsupported_weight=cfg.unsupported_weight,
+        offset=(float(x0), float(y0)),
+    )
+    # cracks on the region's border are where the ROI or the image cuts the silhouette, not
+    # where the subject ends: no evidence there
+    px, py = polys[:, 0], polys[:, 1]
+    on_border = (px < x0 - 0.25) | (px > x1 - 0.75) | (py < y0 - 0.25) | (py > y1 - 0.75)
+    wts_all = torch.where(on_border, torch.zeros_like(wts_all), wts_all)
+    sizes = [poly.shape[0] for poly, _ in contours]
     out_z, out_t, out_w, out_id, curves, hole_flags = [], [], [], [], [], []
-    for poly, hole in contours:
-        _, nrm = contour_normals_2d(poly, cfg.normal_window)
-        refined, wts = refine_subpixel(
-            poly, nrm, signed, threshold, background=bg_crop, radius=cfg.refine_radius, step=cfg.refine_step,
-            edges=edges, support_px=cfg.canny_tolerance_px, unsupported_weight=cfg.unsupported_weight,
-            offset=(float(x0), float(y0)),
-        )
-        # cracks on the region's border are where the ROI or the image cuts the silhouette, not
-        # where the subject ends: no evidence there
-        px, py = poly[:, 0], poly[:, 1]
-        on_border = (px < x0 - 0.25) | (px > x1 - 0.75) | (py < y0 - 0.25) | (py > y1 - 0.75)
-        wts = torch.where(on_border, torch.zeros_like(wts), wts)
+    for (_, hole), refined, wts in zip(contours, refined_all.split(sizes), wts_all.split(sizes)):
         if float(wts.sum()) <= 0:
             continue
         curve = fit_closed_curve(refined, wts, cfg.smoothness_px, ctrl_spacing_px=cfg.ctrl_spacing_px)
@@ -288,8 +317,16 @@ def extract_evidence(
     n2 = outward_normals_2d(t)
     k = contour_plane_normals(z, t, K, undistort=undistort)
     return CameraEvidence(
-        silhouette=mask, diff=diff, roi=region, z=z, tangents=t, normals_2d=n2, k_z=k,
-        weights=torch.cat(out_w), contour_id=torch.cat(out_id), curves=tuple(curves),
+        silhouette=mask,
+        diff=diff,
+        roi=region,
+        z=z,
+        tangents=t,
+        normals_2d=n2,
+        k_z=k,
+        weights=torch.cat(out_w),
+        contour_id=torch.cat(out_id),
+        curves=tuple(curves),
         is_hole=torch.tensor(hole_flags, dtype=torch.bool, device=dev),
     )
 
@@ -324,6 +361,5 @@ def extract_evidence_multi(
     if len(rois) != c or len(und) != c:
         raise ConfigError(None, f"need one roi and one undistort entry per camera ({c} frames)")
     return [
-        extract_evidence(frames[i], background_models[i], Ks[i], rois[i], config, undistort=und[i])
-        for i in range(c)
+        extract_evidence(frames[i], background_models[i], Ks[i], rois[i], config, undistort=und[i]) for i in range(c)
     ]

@@ -16,10 +16,11 @@ import kornia
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from torchtrack.errors import ConfigError
-from torchtrack.evidence.silhouette import Roi, clip_roi, dilate3
+from torchtrack.evidence.silhouette import Roi, _dilate_box, clip_roi
 
 __all__ = ["outline", "canny_on_outline", "trace_contours", "refine_subpixel", "signed_area"]
 
@@ -98,14 +99,16 @@ def canny_on_outline(
     * ``method="band"`` (default, several times faster): the same Canny steps — Gaussian blur
       (reflect border), unnormalised Sobel gradient (replicate border), non-maximum suppression
       along the gradient rounded to 45 degrees, double threshold and 8-connected hysteresis —
-      with the blur and gradient computed densely on the ROI by separable filters and slices,
-      but suppression, thresholds and hysteresis only on the band's pixels. Hysteresis can then
-      only connect weak pixels through the band, which near the outline is where the edge runs.
+      with the blur (separable multiply-adds, the same sums as a convolution) and gradient
+      computed densely on the ROI, but the gradient magnitude, suppression, thresholds and
+      hysteresis only on the band's pixels. Hysteresis can then only connect weak pixels
+      through the band, which near the outline is where the edge runs.
 
     The thresholds are on kornia's unnormalised Sobel magnitude (about 2.6 x the contrast of a
     step after the default blur, so the defaults keep steps of contrast above about 0.04-0.08).
-    oneDNN (mkldnn) convolutions are disabled by default: on ROI-sized single images on one CPU
-    core the native convolution is faster (``scripts/bench_evidence.py`` measures both).
+    oneDNN (mkldnn) convolutions, used by the kornia method only, are disabled by default: on
+    ROI-sized single images on one CPU core the native convolution is faster
+    (``scripts/bench_evidence.py`` measures both).
 
     Args:
         img: ``(H, W)`` or ``(C, H, W)`` image in [0, 1] (3 channels are converted to grey).
@@ -116,7 +119,7 @@ def canny_on_outline(
         sigma: Gaussian blur standard deviation in pixels.
         kernel_size: Gaussian blur window.
         tolerance_px: how far from the outline an edge may lie.
-        mkldnn: let convolutions use oneDNN.
+        mkldnn: let the kornia method's convolutions use oneDNN.
         method: ``"band"`` or ``"kornia"``.
 
     Returns:
@@ -130,76 +133,156 @@ def canny_on_outline(
     out = torch.zeros((h, w), dtype=torch.bool, device=g.device)
     if x1 - x0 < 3 or y1 - y0 < 3:
         return out
-    m = mask[y0:y1, x0:x1]
-    if not bool(m.any()):
+    near = _dilate_box(outline(mask[y0:y1, x0:x1]), int(tolerance_px))
+    band = np.flatnonzero(near.cpu().numpy())
+    if band.size == 0:  # an empty silhouette has an empty outline
         return out
     if not 0 < low_threshold <= high_threshold:
         raise ConfigError(None, f"need 0 < low <= high threshold, got {low_threshold}, {high_threshold}")
     crop = g[:, y0:y1, x0:x1].unsqueeze(0)
     if crop.shape[1] == 3:
         crop = kornia.color.rgb_to_grayscale(crop)
-    near = outline(m)
-    for _ in range(int(tolerance_px)):
-        near = dilate3(near)
-    with torch.no_grad(), _mkldnn(bool(mkldnn)):
+    with torch.no_grad():
         if method == "kornia":
-            _, edges = kornia.filters.canny(
-                crop, low_threshold, high_threshold, (kernel_size, kernel_size), (sigma, sigma)
-            )
+            with _mkldnn(bool(mkldnn)):
+                _, edges = kornia.filters.canny(
+                    crop, low_threshold, high_threshold, (kernel_size, kernel_size), (sigma, sigma)
+                )
             out[y0:y1, x0:x1] = (edges[0, 0] > 0.5) & near
         elif method == "band":
-            band = _band_canny(crop[0, 0], near, low_threshold, high_threshold, sigma, kernel_size)
-            out[y0:y1, x0:x1] = band
+            idx = _band_canny(crop[0, 0], band, low_threshold, high_threshold, sigma, kernel_size)
+            cw = x1 - x0
+            rows = torch.from_numpy(idx // cw + y0).to(g.device)
+            cols = torch.from_numpy(idx % cw + x0).to(g.device)
+            out[rows, cols] = True
         else:
             raise ConfigError(None, f"unknown canny method {method!r} (use 'band' or 'kornia')")
     return out
 
 
-def _band_canny(img: torch.Tensor, band: torch.Tensor, low: float, high: float, sigma: float, ksize: int):
-    """Canny edges restricted to the pixels of ``band`` (see :func:`canny_on_outline`)."""
+def _correlate_taps(x: torch.Tensor, k1: torch.Tensor, dim: int) -> torch.Tensor:
+    """Valid correlation of ``x`` with the 1-D kernel ``k1`` along ``dim`` (0: y, 1: x).
+
+    The taps are multiply-added in order, which gives the same float32 sums as ``conv2d`` with
+    the kernel, without its im2col copy.
+    """
+    n = x.shape[dim] - k1.numel() + 1
+    acc = x.narrow(dim, 0, n) * k1[0]
+    for i in range(1, k1.numel()):
+        acc = torch.addcmul(acc, x.narrow(dim, i, n), k1[i])
+    return acc
+
+
+def _find(sorted_idx: np.ndarray, want: np.ndarray) -> np.ndarray:
+    """Positions of the values ``want`` in the sorted array ``sorted_idx``, -1 where absent."""
+    if sorted_idx.size == 0:
+        return np.full(want.shape, -1)
+    j = np.minimum(np.searchsorted(sorted_idx, want), sorted_idx.size - 1)
+    return np.where(sorted_idx[j] == want, j, -1)
+
+
+def _shifted(idx: np.ndarray, w: int, dy: int, dx: int) -> np.ndarray:
+    """Flat indices of the pixels ``(dy, dx)`` away from ``idx`` (row width ``w``), -1 off the row."""
+    col = idx % w + dx
+    return np.where((col >= 0) & (col < w), idx + dy * w + dx, -1)
+
+
+def _label8(idx: np.ndarray, w: int) -> np.ndarray:
+    """Component labels of the 8-connected pixel set given by sorted flat indices ``idx`` (row width ``w``)."""
+    n = idx.size
+    # each pixel links to its right, lower-left, lower and lower-right neighbours, or to itself
+    nbr = np.stack([_find(idx, _shifted(idx, w, dy, dx)) for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1))], -1)
+    nbr = np.where(nbr >= 0, nbr, np.arange(n)[:, None])
+    graph = csr_matrix((np.ones(4 * n, dtype=bool), nbr.ravel(), np.arange(0, 4 * n + 1, 4)), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def _hysteresis(band: np.ndarray, weak: np.ndarray, strong: np.ndarray, w: int) -> np.ndarray:
+    """The weak band pixels 8-connected to a strong one through weak pixels (``strong`` implies ``weak``).
+
+    A component of the weak-only pixels is kept when one of its pixels touches a strong pixel,
+    so only the (usually few) weak-only pixels are labelled.
+
+    Returns:
+        the sorted flat indices of the kept pixels.
+    """
+    only = np.flatnonzero(weak & ~strong)
+    if only.size == 0:
+        return band[strong]
+    only_idx, strong_idx = band[only], band[strong]
+    lab = _label8(only_idx, w)
+    offsets = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+    touch = np.zeros(only.size, dtype=bool)
+    for dy, dx in offsets:
+        touch |= _find(strong_idx, _shifted(only_idx, w, dy, dx)) >= 0
+    good = np.zeros(int(lab.max()) + 1, dtype=bool)
+    good[lab[touch]] = True
+    keep = strong.copy()
+    keep[only[good[lab]]] = True
+    return band[keep]
+
+
+# suppression neighbour (row, column) offsets of the four gradient sectors
+_SECTOR_DR = np.array([0, 1, 1, 1])
+_SECTOR_DC = np.array([1, 1, 0, -1])
+
+
+def _band_canny(img: torch.Tensor, band: np.ndarray, low: float, high: float, sigma: float, ksize: int) -> np.ndarray:
+    """Canny edges restricted to the band pixels (see :func:`canny_on_outline`).
+
+    The blur and the Sobel gradient are dense; the gradient magnitude is computed at the band's
+    pixels and at their two suppression neighbours only, and hysteresis links the weak band
+    pixels as a sparse 8-connected graph.
+
+    Args:
+        img: ``(H, W)`` grey image.
+        band: sorted flat indices (row-major) of the band's pixels.
+        low: hysteresis low threshold.
+        high: hysteresis high threshold.
+        sigma: Gaussian blur standard deviation.
+        ksize: Gaussian blur window.
+
+    Returns:
+        the sorted flat indices of the edge pixels.
+    """
     h, w = img.shape
-    x = img[None, None]
+    x = img
     if ksize > 1:
         xs = torch.arange(ksize, dtype=img.dtype, device=img.device) - (ksize - 1) / 2
         k1 = torch.exp(-(xs * xs) / (2.0 * sigma * sigma))
         k1 = k1 / k1.sum()  # the kernel of kornia.filters.get_gaussian_kernel1d
         p = ksize // 2
-        x = F.pad(x, (p, p, p, p), mode="reflect")
-        x = F.conv2d(F.conv2d(x, k1.view(1, 1, 1, -1)), k1.view(1, 1, -1, 1))
-    q = F.pad(x, (1, 1, 1, 1), mode="replicate")[0, 0]
-    sx = q[:-2] + 2 * q[1:-1] + q[2:]  # vertical smoothing, (h, w + 2)
-    gx = sx[:, 2:] - sx[:, :-2]
-    sy = q[:, :-2] + 2 * q[:, 1:-1] + q[:, 2:]  # horizontal smoothing, (h + 2, w)
-    gy = sy[2:] - sy[:-2]
-    flat = band.reshape(-1).nonzero()[:, 0]
-    if flat.numel() == 0:
-        return torch.zeros_like(band)
-    r, c = flat // w, flat % w
+        x = F.pad(x[None, None], (p, p, p, p), mode="reflect")[0, 0]
+        x = _correlate_taps(_correlate_taps(x, k1, 1), k1, 0)
+    q = F.pad(x[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    gx = torch.add(q[:-2], q[1:-1], alpha=2) + q[2:]  # vertical smoothing, (h, w + 2)
+    gx = gx[:, 2:] - gx[:, :-2]
+    gy = torch.add(q[:, :-2], q[:, 1:-1], alpha=2) + q[:, 2:]  # horizontal smoothing, (h + 2, w)
+    gy = gy[2:] - gy[:-2]
+    flat = torch.from_numpy(band).to(img.device)
     bx, by = torch.take(gx, flat), torch.take(gy, flat)
-    mag_pad = torch.zeros((h + 2, w + 2), dtype=img.dtype, device=img.device)  # zero outside: never a maximum
-    mag_pad[1:-1, 1:-1] = (gx * gx + gy * gy + 1e-6).sqrt()
-    pflat = (r + 1) * (w + 2) + (c + 1)
-    mag = torch.take(mag_pad, pflat)
+    mag = (bx * bx + by * by + 1e-6).sqrt()
     ang = torch.rad2deg(torch.atan2(by, bx))
     sector = torch.remainder(torch.round(ang / 45.0), 4).long()  # 0: x, 1: +45 deg (y down), 2: y, 3: -45 deg
-    step = torch.tensor([1, (w + 2) + 1, (w + 2), (w + 2) - 1], device=img.device)[sector]
-    fwd = torch.take(mag_pad, pflat + step)
-    bwd = torch.take(mag_pad, pflat - step)
-    diagonal = (sector == 1) | (sector == 3)
-    keep = torch.where(diagonal, (mag > fwd) & (mag > bwd), (mag > bwd) & (mag >= fwd))
-    weak = keep & (mag > low)
-    strong = keep & (mag > high)
-    if not bool(strong.any()):
-        return torch.zeros_like(band)
-    wmap = np.zeros(h * w, dtype=bool)
-    flat_np = flat.cpu().numpy()
-    wmap[flat_np[weak.cpu().numpy()]] = True
-    lab, n = ndimage.label(wmap.reshape(h, w), structure=np.ones((3, 3), dtype=bool))
-    lab = lab.reshape(-1)
-    good = np.zeros(n + 1, dtype=bool)
-    good[lab[flat_np[strong.cpu().numpy()]]] = True
-    good[0] = False
-    return torch.from_numpy(good[lab].reshape(h, w)).to(band.device)
+    # the suppression neighbours along the sector, forward then backward; outside the image the
+    # magnitude is zero, never a maximum
+    sec = sector.cpu().numpy()
+    r, c = np.divmod(band, w)
+    dr, dc = _SECTOR_DR[sec], _SECTOR_DC[sec]
+    nr, nc = np.concatenate((r + dr, r - dr)), np.concatenate((c + dc, c - dc))
+    inside_np = (nr >= 0) & (nr < h) & (nc >= 0) & (nc < w)
+    nflat = torch.from_numpy(np.where(inside_np, nr * w + nc, 0)).to(img.device)
+    inside = torch.from_numpy(inside_np).to(img.device)
+    nx, ny = torch.take(gx, nflat), torch.take(gy, nflat)
+    nmag = torch.where(inside, (nx * nx + ny * ny + 1e-6).sqrt(), 0.0).cpu().numpy()
+    fwd, bwd = nmag[: band.size], nmag[band.size :]
+    mag_np = mag.cpu().numpy()  # the comparisons in NumPy, many times faster than torch's on the CPU
+    keep = np.where(sec % 2 == 1, (mag_np > fwd) & (mag_np > bwd), (mag_np > bwd) & (mag_np >= fwd))
+    weak = keep & (mag_np > low)
+    strong = keep & (mag_np > high)
+    if not strong.any():
+        return np.zeros(0, dtype=np.int64)
+    return _hysteresis(band, weak, strong, w)
 
 
 def signed_area(poly: torch.Tensor) -> torch.Tensor:
@@ -218,10 +301,13 @@ def _trace_numpy(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     shoelace area of each cycle.
     """
     h, w = m.shape
-    p = np.pad(m, 1)
-    fg = p[1:-1, 1:-1]
-    up, lf, dn, rt = ~p[:-2, 1:-1], ~p[1:-1, :-2], ~p[2:, 1:-1], ~p[1:-1, 2:]
-    r, c = np.nonzero(fg & (up | lf | dn | rt))  # boundary pixels, one scan of the image
+    p = np.zeros((h + 2, w + 2), dtype=bool)
+    p[1:-1, 1:-1] = m
+    inner = p[:-2, 1:-1] & p[1:-1, :-2] & p[2:, 1:-1] & p[1:-1, 2:]
+    r, c = np.divmod(np.flatnonzero(m & ~inner), w)  # boundary pixels, one scan of the image
+    pf, wp = p.ravel(), w + 2
+    k = (r + 1) * wp + (c + 1)
+    up, lf, dn, rt = ~pf[k - wp], ~pf[k - 1], ~pf[k + wp], ~pf[k + 1]  # background 4-neighbours
     wv = w + 1  # vertices (i, j), i in 0..h, j in 0..w, at pixel corners (j - 0.5, i - 0.5)
     parts = []
     # (crack test, start vertex offset (di, dj), end offset, direction, midpoint offset (dx, dy));
@@ -232,8 +318,7 @@ def _trace_numpy(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         (dn, (1, 0), (1, 1), 0, (0.0, 0.5)),  # bottom side, walked left to right
         (rt, (1, 1), (0, 1), 3, (0.5, 0.0)),  # right side, walked upwards
     )
-    for side, (si, sj), (ei, ej), d, (mx, my) in specs:
-        sel = side[r, c]
+    for sel, (si, sj), (ei, ej), d, (mx, my) in specs:
         rr, cc = r[sel], c[sel]
         parts.append(
             (
@@ -376,7 +461,9 @@ def refine_subpixel(
     A point keeps weight 1 when its contrast exceeds ``threshold`` and a crossing exists; it is
     left in place with weight 0 otherwise. With ``edges`` (Canny on the outline), points with no
     edge pixel within ``support_px`` (Chebyshev) of the refined position get
-    ``unsupported_weight``.
+    ``unsupported_weight`` (one lookup per point in the edge map dilated by ``support_px``).
+    The profile positions are computed in NumPy, so gradients reach ``refined`` from
+    ``points`` and ``normals_2d`` directly, with the found shift taken as a constant.
 
     Args:
         points: ``(N, 2)`` contour points (pixels, image coordinates).
@@ -410,9 +497,12 @@ def refine_subpixel(
     nrm = normals_2d.to(dtype)
     m = int(round(2 * radius / step)) + 1
     o = torch.linspace(-radius, radius, m, dtype=dtype, device=dev)
-    pos = p.unsqueeze(1) + o.view(1, m, 1) * nrm.unsqueeze(1)  # (N, M, 2)
-    scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], dtype=dtype, device=dev)
-    grid = (pos * scale - 1.0).unsqueeze(0)  # align_corners=True: pixel centres at integers
+    # the sample positions as rows of interleaved (x, y) pairs, (N, 2M), tiled in NumPy, which is
+    # much faster at it than torch's broadcasting over a trailing dimension of 2
+    p_np, nrm_np, o_np = p.detach().cpu().numpy(), nrm.detach().cpu().numpy(), o.cpu().numpy()
+    pos = np.tile(p_np, (1, m)) + np.repeat(o_np, 2) * np.tile(nrm_np, (1, m))
+    scale = np.array([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], dtype=pos.dtype)
+    grid = torch.from_numpy(pos * np.tile(scale, m) - 1.0).to(dev).view(1, n, m, 2)  # align_corners=True
 
     def _sample(img: torch.Tensor) -> torch.Tensor:
         v = F.grid_sample(img.unsqueeze(0), grid, mode="bilinear", padding_mode="border", align_corners=True)
@@ -433,28 +523,32 @@ def refine_subpixel(
         contrast_vec = d_in - d_out
     contrast = contrast_vec.norm(dim=0)  # (N,)
     u = contrast_vec / contrast.clamp_min(torch.finfo(dtype).eps)
-    gp = (g * u.unsqueeze(-1)).sum(0)  # (N, M): positive inside, negative outside
+    # (N, M): positive inside, negative outside
+    gp = g[0] * u[0].unsqueeze(-1) if nc == 1 else (g * u.unsqueeze(-1)).sum(0)
     g0, g1 = gp[:, :-1], gp[:, 1:]
-    down = (g0 > 0) & (g1 <= 0)
-    frac = g0 / (g0 - g1).where(down, torch.ones_like(g0))
+    gp_np = gp.detach().cpu().numpy()
+    down = torch.from_numpy((gp_np[:, :-1] > 0) & (gp_np[:, 1:] <= 0)).to(dev)  # NumPy compares faster
+    frac = g0 / (g0 - g1)  # only used where down, i.e. where g0 - g1 > 0
     s_cross = o[:-1] + step * frac.clamp(0, 1)
-    cand = torch.where(down, s_cross.abs(), torch.full_like(s_cross, math.inf))
-    best = cand.argmin(dim=1)
-    found = torch.isfinite(cand.gather(1, best[:, None]))[:, 0]
+    cand = torch.where(down, s_cross.abs(), math.inf)
+    dist, best = cand.min(dim=1)  # the first crossing nearest to the start point
     s_best = s_cross.gather(1, best[:, None])[:, 0]
-    ok = found & (contrast > threshold)
+    ok = torch.isfinite(dist) & (contrast > threshold)
     shift = torch.where(ok, s_best, torch.zeros_like(s_best))
     refined = points.to(dtype) + shift.unsqueeze(-1) * nrm
     weights = ok.to(dtype)
     if edges is not None and bool(ok.any()):
-        e = edges.bool()
-        q = torch.round(refined - torch.tensor(offset, dtype=dtype, device=dev)).long()
         r = int(support_px)
-        k = torch.arange(-r, r + 1, device=dev)
-        qx = (q[:, 0:1, None] + k.view(1, 1, -1)).expand(-1, 2 * r + 1, -1)
-        qy = (q[:, 1:2, None] + k.view(1, -1, 1)).expand(-1, -1, 2 * r + 1)
-        inside = (qx >= 0) & (qx < e.shape[1]) & (qy >= 0) & (qy < e.shape[0])
-        hit = e[qy.clamp(0, e.shape[0] - 1), qx.clamp(0, e.shape[1] - 1)] & inside
-        supported = hit.flatten(1).any(dim=1)
+        eh, ew = edges.shape[-2:]
+        supported = torch.zeros(n, dtype=torch.bool, device=dev)
+        if r >= 0:
+            # an edge pixel within r of a point is an edge pixel of the r-dilated map at the point
+            near = torch.zeros((eh + 2 * r, ew + 2 * r), dtype=torch.bool, device=dev)
+            near[r : r + eh, r : r + ew] = edges.bool()
+            near = _dilate_box(near, r)
+            q = torch.round(refined - torch.tensor(offset, dtype=dtype, device=dev)).long() + r
+            qx, qy = q[:, 0], q[:, 1]
+            inside = (qx >= 0) & (qx < ew + 2 * r) & (qy >= 0) & (qy < eh + 2 * r)
+            supported = near[qy.clamp(0, eh + 2 * r - 1), qx.clamp(0, ew + 2 * r - 1)] & inside
         weights = torch.where(supported, weights, weights * unsupported_weight)
     return refined.to(points.dtype), weights.to(points.dtype)

@@ -104,6 +104,27 @@ def chord_length_params(points: torch.Tensor) -> tuple[torch.Tensor, float]:
     return s, total
 
 
+def _span(s: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """First control point ``j`` of the span holding each parameter, and the position ``t`` in it."""
+    u = torch.remainder(s, 1.0) * n
+    j = torch.floor(u).clamp(0, n - 1)
+    return j.long(), u - j
+
+
+def _weights(t: torch.Tensor, n: int, order: int) -> tuple[torch.Tensor, ...]:
+    """The four basis values (``order`` 0) or their derivatives (1, 2) at span positions ``t``."""
+    if order == 0:
+        t2, t3, omt = t * t, t * t * t, 1 - t
+        return omt * omt * omt / 6.0, (3 * t3 - 6 * t2 + 4) / 6.0, (-3 * t3 + 3 * t2 + 3 * t + 1) / 6.0, t3 / 6.0
+    if order == 1:
+        t2, omt = t * t, 1 - t
+        return (-0.5 * (omt * omt)) * n, (1.5 * t2 - 2 * t) * n, (-1.5 * t2 + t + 0.5) * n, (0.5 * t2) * n
+    if order == 2:
+        nn = n * n
+        return (1 - t) * nn, (3 * t - 2) * nn, (1 - 3 * t) * nn, t * nn
+    raise ValueError(f"order must be 0, 1 or 2, got {order}")
+
+
 def bspline_basis(s: torch.Tensor, n: int, order: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Uniform periodic cubic B-spline basis on ``n`` control points.
 
@@ -116,34 +137,10 @@ def bspline_basis(s: torch.Tensor, n: int, order: int = 0) -> tuple[torch.Tensor
         idx: ``(S, 4)`` control-point indices (modulo n).
         w: ``(S, 4)`` basis values (or their derivatives).
     """
-    u = torch.remainder(s, 1.0) * n
-    j = torch.floor(u).clamp(0, n - 1)
-    t = (u - j).unsqueeze(-1)
-    if order == 0:
-        w = torch.cat(
-            ((1 - t) ** 3, 3 * t**3 - 6 * t**2 + 4, -3 * t**3 + 3 * t**2 + 3 * t + 1, t**3), -1
-        ) / 6.0
-    elif order == 1:
-        w = torch.cat((-0.5 * (1 - t) ** 2, 1.5 * t**2 - 2 * t, -1.5 * t**2 + t + 0.5, 0.5 * t**2), -1) * n
-    elif order == 2:
-        w = torch.cat((1 - t, 3 * t - 2, 1 - 3 * t, t), -1) * (n * n)
-    else:
-        raise ValueError(f"order must be 0, 1 or 2, got {order}")
-    idx = (j.long().unsqueeze(-1) + torch.arange(4, device=s.device)) % n
+    j, t = _span(s, n)
+    w = torch.stack(_weights(t, n, order), -1)
+    idx = (j.unsqueeze(-1) + torch.arange(4, device=s.device)) % n
     return idx, w
-
-
-def _basis_all(s: torch.Tensor, n: int):
-    """Indices and the basis values with their first and second derivatives, in one pass."""
-    u = torch.remainder(s, 1.0) * n
-    j = torch.floor(u).clamp(0, n - 1)
-    t = (u - j).unsqueeze(-1)
-    t2, t3, omt = t * t, t * t * t, 1 - t
-    w0 = torch.cat((omt**3, 3 * t3 - 6 * t2 + 4, -3 * t3 + 3 * t2 + 3 * t + 1, t3), -1) / 6.0
-    w1 = torch.cat((-0.5 * omt**2, 1.5 * t2 - 2 * t, -1.5 * t2 + t + 0.5, 0.5 * t2), -1) * n
-    w2 = torch.cat((omt, 3 * t - 2, 1 - 3 * t, t), -1) * (n * n)
-    idx = (j.long().unsqueeze(-1) + torch.arange(4, device=s.device)) % n
-    return idx, w0, w1, w2
 
 
 def _fold_order(n: int) -> np.ndarray:
@@ -194,9 +191,26 @@ class ClosedCurve:
         """Number of control points."""
         return int(self.ctrl.shape[0])
 
+    def _span_ctrl(self, s: torch.Tensor) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+        """The four ``(S, 2)`` control points of the span of each parameter, and the position in it."""
+        n = self.n_ctrl
+        j, t = _span(s.to(self.ctrl), n)
+        ext = self.ctrl.index_select(0, torch.arange(n + 3, device=j.device) % n)  # rows j..j+3, no modulo
+        return tuple(ext.index_select(0, j + k) for k in range(4)), t
+
+    @staticmethod
+    def _combine(c: tuple[torch.Tensor, ...], w: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """``sum_k w_k c_k`` over the four control points of each span, summed in order."""
+        return (
+            w[0].unsqueeze(-1) * c[0]
+            + w[1].unsqueeze(-1) * c[1]
+            + w[2].unsqueeze(-1) * c[2]
+            + w[3].unsqueeze(-1) * c[3]
+        )
+
     def _value(self, s: torch.Tensor, order: int) -> torch.Tensor:
-        idx, w = bspline_basis(s.to(self.ctrl), self.n_ctrl, order)
-        return (w.unsqueeze(-1) * self.ctrl[idx]).sum(-2)
+        c, t = self._span_ctrl(s)
+        return self._combine(c, _weights(t, self.n_ctrl, order))
 
     def evaluate(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Points, unit tangents and signed curvature at parameters ``s``.
@@ -210,11 +224,10 @@ class ClosedCurve:
             curvature: ``(S,)`` signed curvature (1/px), positive where the curve bends towards
                 the foreground (on the left as seen on screen), e.g. ``1/r`` on a disc's outline.
         """
-        idx, w0, w1, w2 = _basis_all(s.to(self.ctrl), self.n_ctrl)
-        c = self.ctrl[idx]  # (S, 4, 2)
-        z = (w0.unsqueeze(-1) * c).sum(-2)
-        d1 = (w1.unsqueeze(-1) * c).sum(-2)
-        d2 = (w2.unsqueeze(-1) * c).sum(-2)
+        c, t = self._span_ctrl(s)
+        z = self._combine(c, _weights(t, self.n_ctrl, 0))
+        d1 = self._combine(c, _weights(t, self.n_ctrl, 1))
+        d2 = self._combine(c, _weights(t, self.n_ctrl, 2))
         speed2 = (d1 * d1).sum(-1).clamp_min(_eps(d1) ** 2)
         # screen-left bending is a negative cross product in (x right, y down) coordinates
         curv = -(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / speed2.pow(1.5)

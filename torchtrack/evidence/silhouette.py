@@ -10,9 +10,11 @@ All work happens inside a region of interest (ROI) around the predicted silhouet
 bounds ``(x0, y0, x1, y1)`` with ``x1``/``y1`` exclusive (pixel ``(0, 0)`` is the *centre*
 of the top-left pixel, so the ROI covers the continuous box ``[x0 - 0.5, x1 - 0.5)``).
 
-Connected components are labelled with :func:`scipy.ndimage.label` on the ROI (8-connected
-foreground): on CPU it costs well under a millisecond for a typical ROI, far less than
-``kornia.contrib.connected_components``, which iterates max-pooling until convergence.
+Connected components (8-connected foreground) are found on the ROI as connected runs of
+pixels along the rows, a small graph for :func:`scipy.sparse.csgraph.connected_components`:
+on CPU it costs well under a millisecond for a typical ROI, less than :func:`scipy.ndimage.label`
+on the pixels and far less than ``kornia.contrib.connected_components``, which iterates
+max-pooling until convergence.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from torchtrack.errors import ConfigError
 
@@ -199,17 +202,6 @@ def roi_from_mask(mask: torch.Tensor, pad: int = 0) -> Roi | None:
     return pad_roi((int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1), pad, w, h)
 
 
-def _max3(d: torch.Tensor) -> torch.Tensor:
-    """3x3 maximum filter of a ``(H, W)`` float image by shifted slices (cheaper than ``max_pool2d``)."""
-    r = d.clone()
-    torch.maximum(r[1:, :], d[:-1, :], out=r[1:, :])
-    torch.maximum(r[:-1, :], d[1:, :], out=r[:-1, :])
-    c = r.clone()
-    torch.maximum(c[:, 1:], r[:, :-1], out=c[:, 1:])
-    torch.maximum(c[:, :-1], r[:, 1:], out=c[:, :-1])
-    return c
-
-
 def dilate3(m: torch.Tensor) -> torch.Tensor:
     """3x3 binary dilation of a boolean ``(..., H, W)`` mask by shifted slices (outside is ``False``)."""
     r = m.clone()
@@ -224,35 +216,94 @@ def dilate3(m: torch.Tensor) -> torch.Tensor:
 def erode3(m: torch.Tensor) -> torch.Tensor:
     """3x3 binary erosion of a boolean ``(..., H, W)`` mask (outside the image counts as ``True``,
     so a shape touching the border is not eaten from it, as kornia's geodesic border does)."""
-    return ~dilate3(~m)
+    r = m.clone()
+    r[..., 1:, :] &= m[..., :-1, :]
+    r[..., :-1, :] &= m[..., 1:, :]
+    c = r.clone()
+    c[..., :, 1:] &= r[..., :, :-1]
+    c[..., :, :-1] &= r[..., :, 1:]
+    return c
+
+
+def _dilate_box(m: torch.Tensor, r: int) -> torch.Tensor:
+    """Binary dilation of a boolean ``(..., H, W)`` mask by a ``(2r + 1)``-square (outside is ``False``).
+
+    The same as ``r`` times :func:`dilate3`, by shifted slices along each axis in turn.
+    """
+    if r <= 0:
+        return m
+    rows = m.clone()
+    for s in range(1, r + 1):
+        rows[..., s:, :] |= m[..., :-s, :]
+        rows[..., :-s, :] |= m[..., s:, :]
+    out = rows.clone()
+    for s in range(1, r + 1):
+        out[..., :, s:] |= rows[..., :, :-s]
+        out[..., :, :-s] |= rows[..., :, s:]
+    return out
 
 
 def open_close3(m: torch.Tensor) -> torch.Tensor:
     """Opening then closing with a 3x3 square: removes isolated pixels, then fills pinholes."""
-    return erode3(dilate3(dilate3(erode3(m))))
+    return erode3(_dilate_box(erode3(m), 2))  # the two middle 3x3 dilations make one 5x5
 
 
-def remove_small_components(
-    mask: torch.Tensor, min_area_fraction: float = 0.02, min_area_px: int = 20
-) -> torch.Tensor:
+def _row_runs(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal runs of ``True`` in a boolean ``(H, W)`` array, in row-major order.
+
+    Returns:
+        starts, ends: flat indices in the ``(H, W + 1)`` layout (each row followed by one ``False``
+        pixel), ``ends`` exclusive, so that a run never crosses a row.
+    """
+    h, w = m.shape
+    p = np.zeros((h, w + 1), dtype=bool)
+    p[:, :w] = m
+    flat = p.ravel()
+    t = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    if flat[0]:
+        t = np.r_[0, t]
+    return t[0::2], t[1::2]
+
+
+def _run_components(starts: np.ndarray, ends: np.ndarray, w: int) -> np.ndarray:
+    """8-connected component label of each run of :func:`_row_runs` (``w``: the image width)."""
+    n = starts.size
+    stride = w + 1
+    # the runs of the next row that touch run a, diagonally included, are those ending after
+    # a's start and starting before a's end, one row down
+    lo = np.searchsorted(ends, starts + stride, side="left")
+    hi = np.searchsorted(starts, ends + stride, side="right")
+    count = np.maximum(hi - lo, 0)
+    src = np.repeat(np.arange(n), count)
+    dst = lo[src] + np.arange(src.size) - np.repeat(np.cumsum(count) - count, count)
+    graph = csr_matrix((np.ones(src.size, dtype=bool), (src, dst)), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def remove_small_components(mask: torch.Tensor, min_area_fraction: float = 0.02, min_area_px: int = 20) -> torch.Tensor:
     """Keep the 8-connected components of a ``(H, W)`` boolean mask whose area is at least
     ``max(min_area_px, min_area_fraction * largest_area)``.
 
-    An empty mask stays empty. Labelling uses :func:`scipy.ndimage.label` on the CPU.
+    An empty mask stays empty. The components are those of :func:`scipy.ndimage.label` with a
+    3x3 structure, found on the CPU as connected runs of pixels along the rows.
     """
-    if not bool(mask.any()):
-        return mask
     m = mask.detach().cpu().numpy()
-    lab, n = ndimage.label(m, structure=np.ones((3, 3), dtype=bool))
-    if n <= 1:
-        area = int(m.sum())
-        return mask if area >= min_area_px else torch.zeros_like(mask)
-    areas = np.bincount(lab.ravel(), minlength=n + 1)
-    areas[0] = 0
+    if not m.any():
+        return mask
+    h, w = m.shape
+    starts, ends = _row_runs(m)
+    lab = _run_components(starts, ends, w)
+    areas = np.bincount(lab, weights=ends - starts)
+    if areas.size <= 1:
+        return mask if int(areas.sum()) >= min_area_px else torch.zeros_like(mask)
     keep_min = max(float(min_area_px), float(min_area_fraction) * float(areas.max()))
-    keep = areas >= keep_min
-    keep[0] = False
-    return torch.from_numpy(keep[lab]).to(mask.device)
+    keep = areas[lab] >= keep_min
+    if keep.all():
+        return mask
+    # paint the kept runs: +1 at each start, -1 at each end, running sum
+    step = np.bincount(starts[keep], minlength=h * (w + 1) + 1) - np.bincount(ends[keep], minlength=h * (w + 1) + 1)
+    kept = (np.cumsum(step[:-1]) > 0).reshape(h, w + 1)[:, :w]
+    return torch.from_numpy(np.ascontiguousarray(kept)).to(mask.device)
 
 
 def subtract_background(
@@ -297,17 +348,39 @@ def subtract_background(
     mask = torch.zeros((h, w), dtype=torch.bool, device=x.device)
     if x1 <= x0 or y1 <= y0:
         return diff, mask
-    d = (x[:, y0:y1, x0:x1] - bg[:, y0:y1, x0:x1].to(x)).abs().amax(dim=0)
-    m = d > model.threshold
+    d = diff[y0:y1, x0:x1]
+    ad = (x[:, y0:y1, x0:x1] - bg[:, y0:y1, x0:x1].to(x)).abs()
+    if ad.shape[0] > 1:
+        torch.amax(ad, dim=0, out=d)
+    else:
+        d.copy_(ad[0])
+    m = torch.from_numpy(d.detach().cpu().numpy() > model.threshold).to(x.device)  # faster than torch on the CPU
     if clean:
         m = open_close3(m)
         m = remove_small_components(m, min_area_fraction, min_area_px)
-    if trim_half_contrast and bool(m.any()):
+    mask[y0:y1, x0:x1] = m
+    if trim_half_contrast:
         # boundary pixels below half the contrast of their strongest neighbour are mostly
         # background (coverage < 1/2): dropping them makes the mask the 1/2-coverage region
-        local = _max3(d)
-        edge = m & ~erode3(m)
-        m = m & ~(edge & (d < 0.5 * local))
-    diff[y0:y1, x0:x1] = d
-    mask[y0:y1, x0:x1] = m
+        edge = np.flatnonzero((m & ~erode3(m)).cpu().numpy())
+        if edge.size:
+            r, c = np.divmod(edge, x1 - x0)
+            drop = torch.from_numpy(_below_half_local_max(d, r, c)).to(x.device)
+            rows = torch.from_numpy(r + y0).to(x.device)[drop]
+            cols = torch.from_numpy(c + x0).to(x.device)[drop]
+            mask[rows, cols] = False
     return diff, mask
+
+
+def _below_half_local_max(d: torch.Tensor, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Whether ``d`` at pixels ``(r, c)`` is below half the maximum of ``d`` on their 3x3 neighbourhood.
+
+    Neighbours outside the image are ignored (clamping them to the border repeats pixels
+    already in the neighbourhood).
+    """
+    h, w = d.shape
+    offs = np.arange(-1, 2)
+    rr = np.clip(r[:, None, None] + offs[None, :, None], 0, h - 1)
+    cc = np.clip(c[:, None, None] + offs[None, None, :], 0, w - 1)
+    v = torch.take(d, torch.from_numpy((rr * w + cc).reshape(r.size, 9)).to(d.device))
+    return (v[:, 4] < 0.5 * v.amax(dim=1)).cpu().numpy()
