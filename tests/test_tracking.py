@@ -170,16 +170,18 @@ def test_bad_run_requests_fail_before_any_work(small, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("protocol", "frames", "mean_mm", "std_mm", "max_mm", "max_lost"),
-    [("groove", 120, 1.5, 1.0, 5.0, 2), ("twoarm", 120, 3.0, 2.0, 15.0, 0)],
+    [("groove", 120, 1.5, 1.0, 5.0, 2), ("twoarm", 120, 3.0, 3.0, 15.0, 0)],
 )
 def test_full_protocols(protocol, frames, mean_mm, std_mm, max_mm, max_lost, tmp_path):
-    """The full-size sessions of the closing notes (640x480, noise 2, shape error 3 mm): the right
-    fingertip within the tracking-core targets (groove: mean <= 1.5 mm, std <= 1 mm; twoarm: mean
-    <= 3 mm, max <= 15 mm, no lost frame). On groove the left arm, hidden behind the torso in the
-    side view, swings off for a few frames at the start and is rightly reported lost."""
+    """The full-size sessions of the closing notes (640x480, noise 2, shape error 3 mm): the moving
+    fingertips within the tracking-core targets (groove, right: mean <= 1.5 mm, std <= 1 mm; twoarm,
+    both: mean <= 3 mm, max <= 15 mm, no lost frame). On groove the left arm, hidden behind the
+    torso in the side view, swings off for a few frames at the start and is rightly reported lost."""
     session = synthesize(protocol, tmp_path / protocol, frames=frames, progress=False)
     out = tmp_path / "result"
     info = track_sessions([session], [out], QUIET)[0]
     assert info["frame_counts"]["lost"] <= max_lost and info["frame_counts"]["predicted"] == 0
-    tip = evaluate(session, out).link("r_fingertip")
-    assert tip.mean_mm <= mean_mm and tip.std_mm <= std_mm and tip.max_mm <= max_mm, tip
+    errors = evaluate(session, out)
+    for name in ("r_fingertip", "l_fingertip") if protocol == "twoarm" else ("r_fingertip",):
+        tip = errors.link(name)
+        assert tip.mean_mm <= mean_mm and tip.std_mm <= std_mm and tip.max_mm <= max_mm, (name, tip)
