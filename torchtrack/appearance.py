@@ -138,7 +138,7 @@ def synthesize_appearance(
     contour_cos: float = 0.35,
     outline_probe_px: float = 4.0,
     roi_margin_px: int = 40,
-    inner_gap: float = 0.1,
+    inner_gap: float = 0.05,
     inner_cos: float = 0.15,
     reuse: Appearance | None = None,
 ) -> Appearance:
