@@ -686,3 +686,16 @@ def test_png_over_the_pixel_limit_is_refused_from_its_header(tmp_path):
     path.write_bytes(b"GIF89a" + bytes(20))  # only PNG is decoded
     with pytest.raises(FrameError, match="not a readable PNG"):
         read_png(path)
+
+
+def test_to_luminance_of_8_bit_grey_is_the_exact_quotient():
+    from torchtrack.io.frames import to_luminance
+
+    a = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    out = to_luminance(a, max_value=255)
+    assert out.dtype == np.float32 and out.shape == (16, 16)
+    assert np.array_equal(out, (a.astype(np.float64) / 255.0).astype(np.float32))
+    grey_alpha = np.stack([a, np.full_like(a, 7)], -1)
+    assert np.array_equal(to_luminance(grey_alpha, max_value=255), out)
+    wide = a.astype(np.uint16) * 257  # the same levels in 16 bits
+    assert np.allclose(to_luminance(wide, max_value=65535), out, atol=1e-7)

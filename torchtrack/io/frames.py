@@ -53,6 +53,10 @@ class FrameError(SessionError):
     """A frame (image, mask, background or video frame) is missing, unreadable or of the wrong size."""
 
 
+#: float32 luminance of every 8-bit grey level, as the float64 division below rounds it.
+_LUT8 = (np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)
+
+
 def to_luminance(img: np.ndarray, *, max_value: float) -> np.ndarray:
     """Convert an integer image to float32 luminance in ``[0, 1]``.
 
@@ -73,6 +77,8 @@ def to_luminance(img: np.ndarray, *, max_value: float) -> np.ndarray:
             raise ValueError(f"cannot convert an image with {a.shape[2]} channels to luminance")
     elif a.ndim != 2:
         raise ValueError(f"expected an (H, W) or (H, W, C) image, got shape {a.shape}")
+    if a.dtype == np.uint8 and max_value == 255:  # one table lookup: the same values, a third of the time
+        return _LUT8[a]
     out = a.astype(np.float64) / float(max_value)
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
