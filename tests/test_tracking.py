@@ -41,7 +41,14 @@ def test_short_groove_track_is_accurate(groove, tmp_path):
     assert counts["predicted"] == 0 and counts["lost"] <= 1 and counts["tracked"] + counts["lost"] == 10
     for name in ("joints.csv", "links.csv", "kinematics.csv", "run.json", "config.toml"):
         assert (out / name).is_file()
-    assert any((out / "tb").iterdir())
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out / "tb")).Reload()
+    tags = set(events.Tags()["scalars"])
+    for tag in ("force/r_forearm/front/mean_px", "filter/innovation_norm", "filter/cov_trace_q"):
+        assert tag in tags, tag
+    assert any(t.startswith("inner_force/") for t in tags)  # the internal contours' forces too
+    assert "force/r_forearm/front/magnitude_px" in events.Tags()["histograms"]
     tip = evaluate(groove, out).link("r_fingertip")
     # 640x480, noise 2 grey levels, 3 mm shape error, three orthogonal cameras at 2.5 m
     assert tip.mean_mm < 6.0 and tip.max_mm < 12.0, tip

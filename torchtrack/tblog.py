@@ -5,6 +5,8 @@ Tags, per part ``p`` and camera ``c``:
 * ``force/<p>/<c>/mean_px`` and histogram ``force/<p>/<c>/magnitude_px``: |f_im| of the matched points;
 * ``force/<p>/<c>/count``: number of contour points applying forces;
 * ``force3d/<p>/<c>/mean``: |f_3D| = |n - k_z|;
+* ``inner_force/<p>/<c>/...`` and ``inner_force3d/<p>/<c>/mean``: the same for the internal occluding
+  contours (rims in front of another part, inside the silhouette);
 * ``selection/<p>/<c>``: 1 when the part took forces from the camera; ``visibility/<p>/<c>`` and
   ``observability/<p>/<c>`` (active selection);
 * ``filter/innovation_norm`` (Mahalanobis distance), ``filter/mean_nis``, ``filter/cov_trace_q``,
@@ -57,23 +59,29 @@ class RunLogger:
                     w.add_scalar(f"visibility/{part}/{cam}", float(vis[b, c, p]), k)
                     if obs is not None:
                         w.add_scalar(f"observability/{part}/{cam}", float(obs[b, c, p]), k)
-                if m is None:
-                    continue
-                valid = m.valid[b, c]
-                if not bool(valid.any()):
-                    continue
-                part_of = report.node_part[m.node[b, c]]
-                mag = m.f_im[b, c].norm(dim=-1)
-                mag3 = m.f_3d[b, c].norm(dim=-1)
-                for p, part in enumerate(self.parts):
-                    sel = valid & (part_of == p)
-                    n = int(sel.sum())
-                    w.add_scalar(f"force/{part}/{cam}/count", n, k)
-                    if n == 0:
-                        continue
-                    w.add_scalar(f"force/{part}/{cam}/mean_px", float(mag[sel].mean()), k)
-                    w.add_scalar(f"force3d/{part}/{cam}/mean", float(mag3[sel].mean()), k)
-                    w.add_histogram(f"force/{part}/{cam}/magnitude_px", mag[sel].detach().cpu().to(torch.float64), k)
+                inner = report.inner_matches
+                for tags, matches in ((("force", "force3d"), m), (("inner_force", "inner_force3d"), inner)):
+                    if matches is not None:
+                        self._log_forces(w, k, tags, cam, matches, b, c, report.node_part)
+
+    def _log_forces(self, w, k: int, tags: tuple[str, str], cam: str, matches, b: int, c: int, node_part) -> None:
+        """Count, mean and histogram of |f_im|, and mean |f_3D|, per part, of one camera's matches."""
+        prefix, prefix3d = tags
+        valid = matches.valid[b, c]
+        if not bool(valid.any()):
+            return
+        part_of = node_part[matches.node[b, c]]
+        mag = matches.f_im[b, c].norm(dim=-1)
+        mag3 = matches.f_3d[b, c].norm(dim=-1)
+        for p, part in enumerate(self.parts):
+            sel = valid & (part_of == p)
+            n = int(sel.sum())
+            w.add_scalar(f"{prefix}/{part}/{cam}/count", n, k)
+            if n == 0:
+                continue
+            w.add_scalar(f"{prefix}/{part}/{cam}/mean_px", float(mag[sel].mean()), k)
+            w.add_scalar(f"{prefix3d}/{part}/{cam}/mean", float(mag3[sel].mean()), k)
+            w.add_histogram(f"{prefix}/{part}/{cam}/magnitude_px", mag[sel].detach().cpu().to(torch.float64), k)
 
     def close(self) -> None:
         for w in self.writers:

@@ -125,7 +125,8 @@ class FrameReport:
         camera_mask: (B, C, P) the cameras each part selected.
         part_visibility: (B, C, P) visibility indices.
         observability: (B, C, P) observability indices of the predicted motion (``"active"`` selection).
-        matches: the matches of the final iteration (None when no update ran).
+        matches: the outline matches of the final iteration (None when no update ran).
+        inner_matches: the internal occluding contours of the final iteration (None without).
         update: the filter's update result (None when no update ran).
         node_part: (N,) part of every node (to group forces by part).
         timings: seconds spent per procedure.
@@ -144,6 +145,7 @@ class FrameReport:
     timings: dict[str, float] = field(default_factory=dict)
     mean_nis: torch.Tensor | None = None
     observability: torch.Tensor | None = None
+    inner_matches: Matches | None = None
 
 
 class Tracker:
@@ -251,6 +253,7 @@ class Tracker:
             groups.setdefault(key, []).append(b)
         self.evidence_groups: list[tuple[int, object, list[int]]] = [(s, e, bs) for (s, e, _), bs in groups.items()]
         self.last_matches: Matches | None = None
+        self.last_inner_matches: Matches | None = None  # the internal contours of the last linearisation
         self.last_appearance: Appearance | None = None  # at the last updated state (the "current" contour)
         self.last_silhouettes: dict[tuple[int, int], torch.Tensor] = {}
         self.selector = CameraSelector(model, self.cameras, self.config.selection, self.root)
@@ -438,10 +441,9 @@ class Tracker:
             radius = self.model.node_radius if m.rim_correction else None
             residual, G, weight, mask = contour_measurements(obs, matches, app, self.cameras, radius)
             inner = None if at_prediction or images is None else self.observe_inner(images, app, camera_mask)
+            self.last_inner_matches = None if inner is None else Matches.fixed(inner.obs, inner.node, app)
             if inner is not None:
-                rows = contour_measurements(
-                    inner.obs, Matches.fixed(inner.obs, inner.node, app), app, self.cameras, radius
-                )
+                rows = contour_measurements(inner.obs, self.last_inner_matches, app, self.cameras, radius)
                 residual, G, weight, mask = (torch.cat(pair, 1) for pair in zip((residual, G, weight, mask), rows))
             r_var = var / weight.clamp_min(1e-3)
             self.last_matches = matches
@@ -508,6 +510,7 @@ class Tracker:
                 status=status, notes=notes, camera_mask=camera_mask, part_visibility=visibility,
                 observability=observability, matches=self.last_matches, update=update,
                 node_part=self.model.node_part, timings=clock.seconds, mean_nis=mean_nis,
+                inner_matches=self.last_inner_matches,
             )
 
     def accept(self, predicted: EKFState, obs: ContourObservations, measure, appearance: Appearance, notes):
@@ -521,7 +524,7 @@ class Tracker:
             the new state, the update (None without evidence), the statuses and the mean NIS.
         """
         B = predicted.u.shape[0]
-        self.last_matches = None
+        self.last_matches = self.last_inner_matches = None
         has_obs = obs.mask.flatten(1).any(1)
         if not bool(has_obs.any()):
             self.last_appearance = appearance
