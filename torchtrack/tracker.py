@@ -174,6 +174,9 @@ class Tracker:
                               [backgrounds_of_the_session], sources=[0, 0])
     """
 
+    #: pixels on either side of an internal contour point that must lie inside the observed silhouette
+    INNER_SIDE_PX = 2.5
+
     def __init__(
         self,
         model,
@@ -388,6 +391,12 @@ class Tracker:
                 z, _, ok = search_along_normals(
                     img, uv_all[b, c, idx], n2, radius_px=m.inner_search_px, min_step=m.inner_min_step
                 )
+                # an internal contour has the silhouette on both sides: this rejects the outline's own
+                # edge, and every search of a part that has left the silhouette
+                sil = self.last_silhouettes.get((b, c))
+                if sil is not None:
+                    for side in (-self.INNER_SIDE_PX, self.INNER_SIDE_PX):
+                        ok &= _inside(sil, z + side * n2)
                 if not bool(ok.any()):
                     continue
                 z, n2 = z[ok], n2[ok]
@@ -557,6 +566,16 @@ class Tracker:
                         status[b] = "lost"
                         notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
         return state, update, status, mean_nis
+
+
+def _inside(mask: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """(M,) whether the pixels nearest ``uv`` (M, 2) lie inside the boolean image ``mask`` (H, W)."""
+    H, W = mask.shape
+    px = uv.round().long()
+    ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+    hit = torch.zeros(len(uv), dtype=torch.bool)
+    hit[ok] = mask[px[ok, 1], px[ok, 0]].bool()
+    return hit
 
 
 class _Clock:
