@@ -358,6 +358,10 @@ class Tracker:
         """Internal occluding contours: for every predicted rim node in front of another part (whose
         part selected the camera), the strongest intensity step along its image normal.
 
+        A step is kept only with the observed silhouette (of :meth:`observe`, this frame) on both of its
+        sides, :attr:`INNER_SIDE_PX` away: that rejects the outline's own edge and the searches of a part
+        that has left the silhouette.
+
         Returns:
             the contour points with the nodes that found them, or None where the config turns them off
             or no element found any.
@@ -381,8 +385,8 @@ class Tracker:
             for c in range(C):
                 img = images[s][c]
                 idx = torch.nonzero(wanted[b, c]).flatten()
-                if isinstance(img, str) or idx.numel() == 0:
-                    continue
+                if isinstance(img, str) or idx.numel() == 0 or (b, c) not in self.last_silhouettes:
+                    continue  # no frame, no rim to search, or no silhouette (none observed, or out of view)
                 img = torch.as_tensor(img, dtype=torch.float32)
                 if img.ndim == 3:  # colour: the luminance
                     img = (0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2]) if img.shape[0] == 3 else img[0]
@@ -393,10 +397,9 @@ class Tracker:
                 )
                 # an internal contour has the silhouette on both sides: this rejects the outline's own
                 # edge, and every search of a part that has left the silhouette
-                sil = self.last_silhouettes.get((b, c))
-                if sil is not None:
-                    for side in (-self.INNER_SIDE_PX, self.INNER_SIDE_PX):
-                        ok &= _inside(sil, z + side * n2)
+                sil = self.last_silhouettes[(b, c)]
+                for side in (-self.INNER_SIDE_PX, self.INNER_SIDE_PX):
+                    ok &= _inside(sil, z + side * n2)
                 if not bool(ok.any()):
                     continue
                 z, n2 = z[ok], n2[ok]
