@@ -388,8 +388,6 @@ class Tracker:
                 if isinstance(img, str) or idx.numel() == 0 or (b, c) not in self.last_silhouettes:
                     continue  # no frame, no rim to search, or no silhouette (none observed, or out of view)
                 img = torch.as_tensor(img, dtype=torch.float32)
-                if img.ndim == 3:  # colour: the luminance
-                    img = (0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2]) if img.shape[0] == 3 else img[0]
                 n2 = n_all[b, c, idx]
                 n2 = n2 / (n2 * n2).sum(-1, keepdim=True).sqrt().clamp_min(1e-6)
                 z, _, ok = search_along_normals(
@@ -399,7 +397,7 @@ class Tracker:
                 # edge, and every search of a part that has left the silhouette
                 sil = self.last_silhouettes[(b, c)]
                 for side in (-self.INNER_SIDE_PX, self.INNER_SIDE_PX):
-                    ok &= _inside(sil, z + side * n2)
+                    ok &= _lookup(sil, z + side * n2)[0]
                 if not bool(ok.any()):
                     continue
                 z, n2 = z[ok], n2[ok]
@@ -469,18 +467,14 @@ class Tracker:
         NaN where no camera sees enough of the part. A tracked part whose model leaves the
         silhouettes has been lost, even when its remaining matches agree with each other.
         """
-        B, C, N = appearance.visible.shape
+        B = appearance.visible.shape[0]
         P = len(self.model.part_names)
         inside = torch.zeros(B, P, dtype=torch.float64)
         count = torch.zeros(B, P, dtype=torch.float64)
         part = self.model.node_part.cpu()
         for (b, c), sil in self.last_silhouettes.items():
-            vis = appearance.visible[b, c].cpu()
-            uv = appearance.uv[b, c].detach().cpu().round().long()
-            H, W = sil.shape
-            ok = vis & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-            hit = torch.zeros(N, dtype=torch.bool)
-            hit[ok] = sil[uv[ok, 1], uv[ok, 0]]
+            hit, in_image = _lookup(sil, appearance.uv[b, c].detach().cpu())
+            ok = appearance.visible[b, c].cpu() & in_image
             inside[b] += torch.bincount(part[ok], weights=hit[ok].double(), minlength=P)
             count[b] += torch.bincount(part[ok], minlength=P).double()
         return torch.where(count >= 20, inside / count.clamp_min(1), torch.full_like(count, float("nan")))
@@ -571,14 +565,15 @@ class Tracker:
         return state, update, status, mean_nis
 
 
-def _inside(mask: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """(M,) whether the pixels nearest ``uv`` (M, 2) lie inside the boolean image ``mask`` (H, W)."""
+def _lookup(mask: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The boolean image ``mask`` (H, W) at the pixels nearest ``uv`` (M, 2, CPU): (M,) values (False
+    outside the image) and (M,) whether each pixel is inside the image."""
     H, W = mask.shape
     px = uv.round().long()
     ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
     hit = torch.zeros(len(uv), dtype=torch.bool)
     hit[ok] = mask[px[ok, 1], px[ok, 0]].bool()
-    return hit
+    return hit, ok
 
 
 class _Clock:
