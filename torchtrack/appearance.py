@@ -243,15 +243,13 @@ def synthesize_appearance(
     probe_idx, probe_ok = cells(uv + outline_probe_px * n2d)
     probe_other = other_part_depth(depths_at(zraw, probe_idx))
     other_outside = probe_ok & torch.isfinite(probe_other)
-    covered_outside = other_outside
     # the part itself may cover the outside too: a forearm seen end-on has rim nodes all round its
     # length, and only the outermost ring lies on the outline (probed a cell further: the part's
     # own samples reach its outline)
     self_idx, self_ok = cells(uv + (outline_probe_px + cell_px) * n2d)
     own = torch.gather(zraw.flatten(2), 2, node_part.view(1, 1, N) * zraw.shape[-1] + self_idx)
     own_outside = self_ok & torch.isfinite(own)
-    covered_outside = covered_outside | own_outside
-    contour = visible & on_rim & ~covered_outside
+    contour = visible & on_rim & ~(other_outside | own_outside)
     # an internal occluding contour: near the exact rim, with another part behind it just outside,
     # and not its own part (already at the nearer probe)
     own_near = torch.gather(zraw.flatten(2), 2, node_part.view(1, 1, N) * zraw.shape[-1] + probe_idx)
