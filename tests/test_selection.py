@@ -203,3 +203,19 @@ def test_active_selection_in_the_tracking_loop(tmp_path):
         assert set(f["cameras"]) == {"torso", "neck", "head", "r_upper_arm", "r_forearm", "l_upper_arm", "l_forearm"}
         assert all(set(c) <= {"front", "side", "top"} for c in f["cameras"].values())
         assert len(f["cameras"]["r_forearm"]) >= 2  # the tracked arm is seen from two cameras at least
+
+
+def test_active_selection_keeps_a_fading_view_until_the_release_threshold():
+    """Hysteresis: a camera selected at the previous frame stays while its index is at least
+    release_visibility; a camera not selected before needs min_visibility."""
+    vi = torch.tensor([[[0.9], [0.15], [0.05]]])  # (B, C, P) = (1, 3, 1)
+    oi = torch.tensor([[[10.0], [10.0], [10.0]]])
+    s = SelectionSettings(method="active", min_visibility=0.2, release_visibility=0.1)
+    kw = {"visibility": vi, "observability": oi}
+    assert select_cameras(None, s, **kw)[0, :, 0].tolist() == [True, False, False]
+    before = torch.tensor([[[True], [True], [True]]])
+    assert select_cameras(None, s, previous=before, **kw)[0, :, 0].tolist() == [True, True, False]
+    assert select_cameras(None, s, previous=~before, **kw)[0, :, 0].tolist() == [True, False, False]
+    # the visible method has no memory
+    visible = SelectionSettings(method="visible", min_visibility=0.2, release_visibility=0.1)
+    assert select_cameras(None, visible, previous=before, **kw)[0, :, 0].tolist() == [True, False, False]

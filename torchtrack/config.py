@@ -162,6 +162,9 @@ class SelectionSettings:
         min_observability: ``"active"`` also drops a visible camera whose observability index is below
             this fraction of the part's best camera's (a degenerate view)...
         keep_observant: ... but never one of this many most observant visible cameras.
+        release_visibility: ``"active"``: a camera a part selected at the previous frame stays visible
+            to it while its visibility index is at least this (at most ``min_visibility``): hysteresis,
+            so that a part sliding behind another keeps a view that still constrains it.
     """
 
     method: str = field(default="visible", metadata=_range(choices=("visible", "active", "all")))
@@ -170,6 +173,7 @@ class SelectionSettings:
     raster_grid: int = field(default=32, metadata=_range(4, 1024))
     min_observability: float = field(default=0.2, metadata=_range(0.0, 1.0))
     keep_observant: int = field(default=3, metadata=_range(1, 1000))
+    release_visibility: float = field(default=0.1, metadata=_range(0.0, 1.0))
 
 
 @dataclass(frozen=True)

@@ -91,6 +91,7 @@ def select_cameras(
     observability: torch.Tensor | None = None,
     min_observability: float = 0.0,
     keep_observant: int = 3,
+    previous: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The cameras selected by every part.
 
@@ -107,6 +108,9 @@ def select_cameras(
         keep_observant: this many of a part's most observant visible cameras are never dropped as
             degenerate (the paper's three orthogonal views; with fewer, depth along a view is weakly
             constrained, and the ablation shows dropping one of three cameras costs accuracy).
+        previous: (B, C, P) the cameras selected at the previous frame: ``"active"`` keeps them visible
+            while their visibility index stays at least ``release_visibility`` (hysteresis: a part
+            sliding behind another keeps a view that still constrains it).
 
     Returns:
         (B, C, P) bool: ``mask[b, c, p]`` when part p takes forces from camera c.
@@ -123,6 +127,8 @@ def select_cameras(
     if settings.method == "all":
         return torch.ones_like(vi, dtype=torch.bool)
     visible = vi >= settings.min_visibility
+    if settings.method == "active" and previous is not None and previous.shape == vi.shape:
+        visible = visible | (previous & (vi >= min(settings.release_visibility, settings.min_visibility)))
     active = settings.method == "active" and observability is not None
     if active and min_observability > 0:
         oi = torch.where(visible, observability.to(vi.dtype), torch.full_like(vi, -1.0))
@@ -184,6 +190,7 @@ class CameraSelector:
         self.min_observability, self.keep_observant = float(min_observability), int(keep_observant)
         self.max_faces_per_part, self.bins = max_faces_per_part, bins
         self._meshes = None
+        self._previous: torch.Tensor | None = None  # the last frame's choice (visibility hysteresis)
 
     @property
     def meshes(self):
@@ -222,5 +229,6 @@ class CameraSelector:
             with torch.no_grad():
                 oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1], bins=self.bins)
         mask = select_cameras(predicted, sel, visibility=vi, observability=oi, min_observability=self.min_observability,
-                              keep_observant=self.keep_observant)  # fmt: skip
+                              keep_observant=self.keep_observant, previous=self._previous)  # fmt: skip
+        self._previous = mask
         return mask, vi, oi
