@@ -27,7 +27,7 @@ from torchtrack.evidence import (
     trace_contours,
 )
 from torchtrack.evidence.curve import bspline_basis, chord_length_params
-from torchtrack.evidence.silhouette import dilate3, erode3
+from torchtrack.evidence.silhouette import dilate3, dilate_box, erode3
 from torchtrack.testing import gradcheck64
 
 SIGMA = 2.0 / 255.0
@@ -589,3 +589,12 @@ def test_config_errors():
         fit_closed_curve(torch.zeros(3, 2))
     with pytest.raises(ConfigError):
         contour_plane_normals(torch.zeros(2, 2), torch.zeros(3, 2), torch.eye(3))
+
+
+def test_dilate_box_is_repeated_3x3_dilation():
+    g = torch.Generator().manual_seed(5)
+    m = torch.rand(2, 23, 31, generator=g) > 0.93
+    ref = m
+    for r in range(4):
+        assert torch.equal(dilate_box(m, r), ref), r
+        ref = dilate3(ref)

@@ -20,7 +20,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from torchtrack.errors import ConfigError
-from torchtrack.evidence.silhouette import Roi, _dilate_box, clip_roi
+from torchtrack.evidence.silhouette import Roi, clip_roi, dilate_box
 
 __all__ = ["outline", "canny_on_outline", "trace_contours", "refine_subpixel", "signed_area"]
 
@@ -133,7 +133,7 @@ def canny_on_outline(
     out = torch.zeros((h, w), dtype=torch.bool, device=g.device)
     if x1 - x0 < 3 or y1 - y0 < 3:
         return out
-    near = _dilate_box(outline(mask[y0:y1, x0:x1]), int(tolerance_px))
+    near = dilate_box(outline(mask[y0:y1, x0:x1]), int(tolerance_px))
     band = np.flatnonzero(near.cpu().numpy())
     if band.size == 0:  # an empty silhouette has an empty outline
         return out
@@ -528,7 +528,7 @@ def refine_subpixel(
     g0, g1 = gp[:, :-1], gp[:, 1:]
     gp_np = gp.detach().cpu().numpy()
     down = torch.from_numpy((gp_np[:, :-1] > 0) & (gp_np[:, 1:] <= 0)).to(dev)  # NumPy compares faster
-    frac = g0 / (g0 - g1)  # only used where down, i.e. where g0 - g1 > 0
+    frac = g0 / (g0 - g1).where(down, 1.0)  # a crossing where down (there g0 - g1 > 0); no inf elsewhere
     s_cross = o[:-1] + step * frac.clamp(0, 1)
     cand = torch.where(down, s_cross.abs(), math.inf)
     dist, best = cand.min(dim=1)  # the first crossing nearest to the start point
@@ -545,7 +545,7 @@ def refine_subpixel(
             # an edge pixel within r of a point is an edge pixel of the r-dilated map at the point
             near = torch.zeros((eh + 2 * r, ew + 2 * r), dtype=torch.bool, device=dev)
             near[r : r + eh, r : r + ew] = edges.bool()
-            near = _dilate_box(near, r)
+            near = dilate_box(near, r)
             q = torch.round(refined - torch.tensor(offset, dtype=dtype, device=dev)).long() + r
             qx, qy = q[:, 0], q[:, 1]
             inside = (qx >= 0) & (qx < ew + 2 * r) & (qy >= 0) & (qy < eh + 2 * r)

@@ -38,6 +38,7 @@ __all__ = [
     "pad_roi",
     "roi_from_mask",
     "dilate3",
+    "dilate_box",
     "erode3",
     "open_close3",
     "remove_small_components",
@@ -225,7 +226,7 @@ def erode3(m: torch.Tensor) -> torch.Tensor:
     return c
 
 
-def _dilate_box(m: torch.Tensor, r: int) -> torch.Tensor:
+def dilate_box(m: torch.Tensor, r: int) -> torch.Tensor:
     """Binary dilation of a boolean ``(..., H, W)`` mask by a ``(2r + 1)``-square (outside is ``False``).
 
     The same as ``r`` times :func:`dilate3`, by shifted slices along each axis in turn.
@@ -245,7 +246,7 @@ def _dilate_box(m: torch.Tensor, r: int) -> torch.Tensor:
 
 def open_close3(m: torch.Tensor) -> torch.Tensor:
     """Opening then closing with a 3x3 square: removes isolated pixels, then fills pinholes."""
-    return erode3(_dilate_box(erode3(m), 2))  # the two middle 3x3 dilations make one 5x5
+    return erode3(dilate_box(erode3(m), 2))  # the two middle 3x3 dilations make one 5x5
 
 
 def _row_runs(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
