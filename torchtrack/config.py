@@ -160,7 +160,9 @@ class SelectionSettings:
         raster_grid: ``"active"``: samples per side of each part's projected bounding box in the
             visibility raster.
         min_observability: ``"active"`` also drops a visible camera whose observability index is below
-            this fraction of the part's best camera's (a degenerate view)...
+            this fraction of the part's best camera's (a degenerate view). Off (0) by default: on the
+            degenerate rig, dropping the camera that looks along the forearm lost the arm (0.2: 138 and
+            214 mm mean tip error on two sessions, against 11.9 and 37.9 mm without the drop)...
         keep_observant: ... but never one of this many most observant visible cameras.
         release_visibility: ``"active"``: a camera a part selected at the previous frame stays visible
             to it while its visibility index is at least this (at most ``min_visibility``): hysteresis,
@@ -171,7 +173,7 @@ class SelectionSettings:
     min_visibility: float = field(default=0.2, metadata=_range(0.0, 1.0))
     max_cameras: int = field(default=8, metadata=_range(1, 1000))
     raster_grid: int = field(default=32, metadata=_range(4, 1024))
-    min_observability: float = field(default=0.2, metadata=_range(0.0, 1.0))
+    min_observability: float = field(default=0.0, metadata=_range(0.0, 1.0))
     keep_observant: int = field(default=3, metadata=_range(1, 1000))
     release_visibility: float = field(default=0.1, metadata=_range(0.0, 1.0))
 

@@ -10,10 +10,11 @@ The selection is a pluggable step. The built-in policies:
   :func:`~torchtrack.raster.bbox_visibility`) is at least ``min_visibility``; the visible cameras
   are ordered by the observability index of the part's predicted motion (the area swept between its
   current and predicted occluding contours, :mod:`torchtrack.observability`) and the best
-  ``max_cameras`` are used. A visible camera whose view of the predicted motion is degenerate (its
-  index below ``min_observability`` times the part's best camera's) is dropped too, but never one
-  of the ``keep_observant`` (3) most observant: with the paper's three cameras the ordering alone
-  decides, with more (a camera looking along a limb, say) the degenerate extra views go.
+  ``max_cameras`` are used. With ``min_observability`` > 0, a visible camera whose view of the
+  predicted motion is degenerate (its index below that fraction of the part's best camera's) is
+  dropped too, but never one of the ``keep_observant`` (3) most observant. It is off by default: a
+  camera looking along a forearm sees little of its predicted motion, yet its outline still pins the
+  forearm across its axis, and dropping it lost the arm on the degenerate rig of the ablation.
 
 The tracker passes the resulting (B, C, P) mask to :func:`~torchtrack.matching.match_points`: a
 camera's contour points can only be matched to nodes of the parts that selected it.
