@@ -155,6 +155,83 @@ def test_mahalanobis_and_nis_against_dense_formulas():
     torch.testing.assert_close(res3.nis[0, 3], e[0, 3:6] @ torch.linalg.inv(S[3:6, 3:6]) @ e[0, 3:6])
 
 
+def _dense_grouped_update(u, P, e, G, r, used, group, group_var):
+    """Textbook update with the dense noise R = diag(r) + group_var [same group] on the rows ``used``."""
+    n = len(u)
+    Gm, em, g = G[used], e[used], group[used]
+    R = np.diag(r[used]) + group_var * ((g[:, None] == g[None]) & (g[:, None] >= 0))
+    S = Gm @ P @ Gm.T + R
+    K = P @ Gm.T @ np.linalg.inv(S)
+    A = np.eye(n) - K @ Gm
+    return u + K @ em, A @ P @ A.T + K @ R @ K.T, em @ np.linalg.inv(S) @ em
+
+
+@pytest.mark.parametrize("form", FORMS)
+def test_grouped_rows_match_dense_textbook_update(form):
+    torch.manual_seed(3)
+    B, N, M = 3, 8, 40
+    u, P, e, G, r = random_problem(B=B, N=N, M=M)
+    group = torch.randint(-1, 5, (B, M))  # -1: a row in no group
+    mask = torch.rand(B, M) > 0.15
+    e[1, 4] += 40.0  # an outlier for the gate
+    mask[1, 4] = True
+    group_var = torch.tensor([0.7, 2.0, 0.0])  # the last element: independent rows
+    res = ekf_update(u, P, e, G, r, mask, gate_chi2=9.0, form=form, group=group, group_var=group_var)
+    assert bool(res.gated[1, 4])
+    for b in range(B):
+        gv = float(group_var[b])
+        g = group[b].numpy()
+        marginal = (G[b] @ P[b] @ G[b].T).diagonal().numpy() + r[b].numpy() + gv * (g >= 0)
+        nis = np.where(mask[b].numpy(), e[b].numpy() ** 2 / marginal, 0.0)
+        np.testing.assert_allclose(res.nis[b].numpy(), nis, rtol=1e-10, atol=1e-12)
+        used = mask[b].numpy() & (nis <= 9.0)
+        assert torch.equal(res.used[b], torch.tensor(used))
+        u_ref, P_ref, d2 = _dense_grouped_update(
+            u[b].numpy(), P[b].numpy(), e[b].numpy(), G[b].numpy(), r[b].numpy(), used, g, gv
+        )
+        np.testing.assert_allclose(res.u[b].numpy(), u_ref, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(res.P[b].numpy(), P_ref, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(float(res.mahalanobis[b]) ** 2, d2, rtol=1e-9)
+    plain = ekf_update(u, P, e, G, r, mask, gate_chi2=9.0, form=form)
+    torch.testing.assert_close(res.u[2], plain.u[2], rtol=0, atol=1e-12)  # group_var = 0: no groups
+
+
+def test_a_groups_common_offset_carries_no_information():
+    # a large shared variance: an offset added to every row of a group barely moves the estimate, while
+    # the same offset on independent rows moves it
+    u, P, e, G, r = random_problem(B=2, N=6, M=30)
+    group = (torch.arange(30) // 10).expand(2, 30).contiguous()
+    shifted = e + 5.0 * (group == 1)
+    for form in FORMS:
+        a = ekf_update(u, P, e, G, r, form=form, group=group, group_var=1e8)
+        b = ekf_update(u, P, shifted, G, r, form=form, group=group, group_var=1e8)
+        torch.testing.assert_close(a.u, b.u, rtol=0, atol=1e-5)
+        c, d = ekf_update(u, P, e, G, r, form=form), ekf_update(u, P, shifted, G, r, form=form)
+        assert float((c.u - d.u).abs().max()) > 0.1
+
+
+def test_iterated_update_takes_the_groups_of_its_measure():
+    u_pred, P_pred, measure, z, h, r = _projection_problem()
+    B, M = z.shape
+    group = (torch.arange(M) % 3).expand(B, M).contiguous()
+    one = iterated_update(u_pred, P_pred, lambda u: (*measure(u), group), iterations=1, group_var=0.5)
+    ref = ekf_update(u_pred, P_pred, *measure(u_pred), group=group, group_var=0.5)
+    torch.testing.assert_close(one.u, ref.u, rtol=0, atol=0)
+    torch.testing.assert_close(one.P, ref.P, rtol=0, atol=0)
+    assert not torch.allclose(one.u, ekf_update(u_pred, P_pred, *measure(u_pred)).u)
+
+
+def test_grouped_rows_reject_bad_settings():
+    u, P, e, G, r = random_problem(B=2, N=4, M=8)
+    group = torch.zeros(2, 8, dtype=torch.long)
+    with pytest.raises(ValueError, match="block=1"):
+        ekf_update(u, P, e, G, r, block=2, group=group, group_var=1.0)
+    with pytest.raises(ValueError, match="group must be"):
+        ekf_update(u, P, e, G, r, group=group[:, :4], group_var=1.0)
+    with pytest.raises(ConfigError):
+        ekf_update(u, P, e, G, r, group=group, group_var=-1.0)
+
+
 # --------------------------------------------------------------------------------------------------------
 # (b) discretisation
 # --------------------------------------------------------------------------------------------------------

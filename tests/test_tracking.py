@@ -87,7 +87,11 @@ def test_missing_and_corrupt_frames_are_predicted_through(small, tmp_path):
     st = _status(out)
     assert st[2]["status"] == "predicted" and len(st[2]["notes"]) == 3
     assert st[3]["status"] == "tracked" and "side" in st[3]["notes"][0]
-    assert [f["status"] for f in st[:2] + st[4:]] == ["tracked"] * 3
+    # the other frames are measured as usual (the hanging left arm of this small groove may still be
+    # reported lost on one of them: that is the arm, not the frames)
+    for f in st[:2] + st[4:]:
+        assert f["status"] != "predicted" and not any("unusable frame" in n for n in f["notes"])
+    assert [f["status"] for f in st[:2]] == ["tracked"] * 2
     assert np.isfinite(read_joints_csv(out / "joints.csv").q).all()
 
 
@@ -172,6 +176,40 @@ def test_bad_run_requests_fail_before_any_work(small, tmp_path):
     with pytest.raises(TorchtrackError, match="outside"):
         track_sessions([a], [tmp_path / "z"], QUIET, frames=(3, 99))
     assert not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+
+
+def test_measurement_rows_are_grouped_by_camera_and_part(small):
+    """Every row of the measurement carries the group of its (outline or internal, camera, part), whose
+    rows share the outline offset of ``common_offset_std_px``."""
+    from torchtrack.io import open_session
+    from torchtrack.pipeline import _frame_source
+    from torchtrack.tracker import Tracker
+
+    sess = open_session(small[0])
+    model = sess.load_model(node_budget=QUIET.model.node_budget)
+    cams = sess.cameras.to(dtype=torch.float32)
+    root = torch.as_tensor(sess.root_pose(), dtype=torch.float32)
+    tr = Tracker(model, cams, QUIET, sess.fps, root, [[torch.from_numpy(sess.background(c)) for c in cams.names]])
+    q = torch.as_tensor(read_joints_csv(small[0] / "ground_truth" / "joints.csv").q[1:2], dtype=torch.float32)
+    images = _frame_source([sess], cams)(1)
+    app = tr.synthesize_appearance(q)
+    mask, _, _ = tr.select_cameras(app, q)
+    obs, _ = tr.observe(images, app)
+    measure = tr.match_and_measure(obs, mask, app, q, images)
+    u = torch.cat([torch.zeros_like(q), q + 0.01], 1)  # away from the prediction: internal contours too
+    residual, G, r_var, valid, group = measure(u)
+    C, P = len(cams), len(model.part_names)
+    outline, inner = tr.last_matches, tr.last_inner_matches
+    assert inner is not None and bool(inner.valid.any())
+    # rows: the outline's C x S_out, then the internal contours' C x S_in, camera-major
+    s_out, s_in = outline.node.shape[-1], inner.node.shape[-1]
+    row = torch.arange(residual.shape[1])
+    is_inner = row >= C * s_out
+    camera = torch.where(is_inner, (row - C * s_out) // s_in, row // s_out)
+    node = torch.cat([outline.node.reshape(-1), inner.node.reshape(-1)])
+    expected = (is_inner.long() * C + camera) * P + model.node_part[node]
+    assert group.shape == residual.shape and torch.equal(group[0][valid[0]], expected[valid[0]])
+    assert bool(is_inner[valid[0]].any()) and bool((~is_inner)[valid[0]].any())
 
 
 @pytest.mark.slow

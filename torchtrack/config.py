@@ -55,6 +55,10 @@ class FilterSettings:
         huber: Huber threshold of the iterated update, in standard deviations of a measurement: rows with
             larger residuals are down-weighted (iteratively reweighted least squares), which bounds the
             pull of wrong matches and local shape errors. 0 gives plain least squares.
+        common_offset_std_px: standard deviation of an offset along the normals shared by all the contour
+            points of one part in one camera (its outline dilated or eroded by the part's radius error,
+            the silhouette threshold or blur), pixels. The update marginalises it, so the pose is not
+            bent to explain a thicker or thinner outline. 0 treats every point as independent.
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
@@ -67,6 +71,7 @@ class FilterSettings:
     lost_nis: float = field(default=50.0, metadata=_range(0.0, 1e9, lo_open=True))
     lost_support: float = field(default=0.6, metadata=_range(0.0, 1.0))
     huber: float = field(default=1.5, metadata=_range(0.0, 100.0))
+    common_offset_std_px: float = field(default=0.5, metadata=_range(0.0, 100.0))
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ FrameSource = Callable[[int], Sequence[Sequence[torch.Tensor | str]]]
 PER_BATCH_SETTINGS: dict[str, tuple[str, ...]] = {
     "filter": (
         "damping", "acc_std", "meas_std_px", "init_q_std", "init_qdot_std", "gate_chi2", "lost_nis", "lost_support",
-        "huber",
+        "huber", "common_offset_std_px",
     ),
     "matching": ("eps_scale", "max_distance_px"),
     "evidence": ("unsupported_weight",),
@@ -227,6 +227,7 @@ class Tracker:
         if torch.is_tensor(huber):
             huber = torch.where(huber > 0, huber, torch.full_like(huber, float("inf")))
         self.huber = huber if torch.is_tensor(huber) or huber > 0 else None
+        self.offset_var = _per_batch(self.configs, "filter", "common_offset_std_px", like, square=True)
         self.eps_scale = _per_batch(self.configs, "matching", "eps_scale", like)
         self.max_distance_px = _per_batch(self.configs, "matching", "max_distance_px", like)
         ev = self.config.evidence
@@ -435,6 +436,9 @@ class Tracker:
         from the nodes at ``u``: from the second linearisation on, the search starts from an estimate
         already corrected by the outlines, nearer the edges than the prediction. The last outline
         matches are kept in ``self.last_matches``.
+
+        Every row is labelled with its group, one per (camera, part) for the outline and another for the
+        internal contours: the rows of a group share the offset of ``[filter] common_offset_std_px``.
         """
         m = self.config.matching
         var = self.meas_var if isinstance(self.meas_var, float) else self.meas_var.unsqueeze(-1)  # float or (B, 1)
@@ -450,16 +454,26 @@ class Tracker:
             )
             radius = self.model.node_radius if m.rim_correction else None
             residual, G, weight, mask = contour_measurements(obs, matches, app, self.cameras, radius)
+            group = self._groups(matches.node, 0)
             inner = None if at_prediction or images is None else self.observe_inner(images, app, camera_mask)
             self.last_inner_matches = None if inner is None else Matches.fixed(inner.obs, inner.node, app)
             if inner is not None:
                 rows = contour_measurements(inner.obs, self.last_inner_matches, app, self.cameras, radius)
-                residual, G, weight, mask = (torch.cat(pair, 1) for pair in zip((residual, G, weight, mask), rows))
+                rows = (*rows, self._groups(inner.node, 1))
+                residual, G, weight, mask, group = (
+                    torch.cat(pair, 1) for pair in zip((residual, G, weight, mask, group), rows)
+                )
             r_var = var / weight.clamp_min(1e-3)
             self.last_matches = matches
-            return residual, G, r_var, mask
+            return residual, G, r_var, mask, group
 
         return measure
+
+    def _groups(self, node: torch.Tensor, kind: int) -> torch.Tensor:
+        """(B, C * S) group of the rows of the nodes ``node`` (B, C, S): ``(kind * C + camera) * P + part``."""
+        B, C, S = node.shape
+        camera = torch.arange(C, device=node.device).view(1, C, 1)
+        return ((kind * C + camera) * len(self.model.part_names) + self.model.node_part[node]).reshape(B, C * S)
 
     def silhouette_support(self, appearance: Appearance) -> torch.Tensor:
         """(B, P) fraction of each part's visible nodes that project inside the observed silhouettes.
@@ -483,7 +497,7 @@ class Tracker:
         """StateUpdate: iterated EKF update with Mahalanobis gating and joint limits."""
         return iterated_update(
             predicted.u, predicted.P, measure, iterations=self.config.filter.iterations, gate_chi2=self.gate_chi2,
-            lower=self.model.lower, upper=self.model.upper, huber=self.huber,
+            lower=self.model.lower, upper=self.model.upper, huber=self.huber, group_var=self.offset_var,
         )
 
     # -- the loop ----------------------------------------------------------------------------------

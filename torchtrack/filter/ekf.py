@@ -16,7 +16,8 @@ The pure functions are
 * :func:`discretize` -- exact discrete transition ``Phi = expm(A dt)`` and noise ``Qd``;
 * :func:`ekf_predict` -- ``u' = Phi u``, ``P' = Phi P Phi^T + Qd``;
 * :func:`ekf_update` -- information-form gain (cheap for ``M >> N`` measurements with a diagonal
-  noise), Joseph-form covariance, masks and Mahalanobis gating;
+  noise, optionally plus an error shared by each group of rows), Joseph-form covariance, masks and
+  Mahalanobis gating;
 * :func:`innovation_form_update` -- the textbook ``S = G P G^T + R`` reference;
 * :func:`iterated_update` -- the iterated EKF (projected Gauss-Newton on the MAP objective);
 * :func:`apply_joint_limits` -- clamps ``q`` to its limits with a truncated-Gaussian covariance;
@@ -51,7 +52,9 @@ __all__ = [
 
 _FLOATS = (torch.float32, torch.float64)
 
-Measure = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+#: ``u -> (residual, G, r_var, mask)``, or ``(residual, G, r_var, mask, group)`` with the rows' groups
+#: (see :func:`ekf_update`).
+Measure = Callable[[torch.Tensor], tuple[torch.Tensor, ...]]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -482,7 +485,10 @@ def _marginals(P: torch.Tensor, G: torch.Tensor, valid: torch.Tensor):
 
 
 def _nis(GP, G, s, e, r, valid, block: int) -> torch.Tensor:
-    """Per-row normalised innovation squared with the prior's marginal innovation covariance ``(B, M)``."""
+    """Per-row normalised innovation squared with the prior's marginal innovation covariance ``(B, M)``.
+
+    ``r`` holds each row's whole marginal measurement variance (its group's shared variance included).
+    """
     if block == 1:
         return torch.where(valid, e * e / (s + r), torch.zeros_like(e))
     B, M, N = G.shape
@@ -511,30 +517,57 @@ def _nis(GP, G, s, e, r, valid, block: int) -> torch.Tensor:
     return torch.where(valid, nis, torch.zeros_like(nis))
 
 
-def _gain_update(u, P, e, G, r, used, form: str):
-    """One linear update on the rows ``used`` (others carry exactly zero weight). Returns ``(u, P, d2)``."""
+def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None):
+    """One linear update on the rows ``used`` (others carry exactly zero weight). Returns ``(u, P, d2)``.
+
+    ``group`` (B, M) and ``group_var`` (a float or ``(B, 1)``): the noise is ``R = diag(r) + group_var E E^T``
+    with ``E`` the one-hot groups of the used rows (a negative group: none).
+    """
     # G and r are finite everywhere here (invalid rows were zeroed / set to 1 by the caller)
     em = torch.where(used, e, torch.zeros_like(e))
     I = _eye_like(P)
+    grouped = group is not None
+    if grouped:
+        in_group = used & (group >= 0)
+        gidx = group.clamp_min(0)
     if form == "information":
         # Y = P^-1 + G^T W G; with P = L L^T, Y^-1 = L (I + L^T H L)^-1 L^T (no P^-1 formed, I + ... >= I)
         w = torch.where(used, 1.0 / r, torch.zeros_like(r))  # exactly zero weight on unused rows
         Gw = G * w.unsqueeze(-1)
         H = _sym(G.transpose(-1, -2) @ Gw)  # (B, N, N)
         b = torch.einsum("bmn,bm->bn", Gw, em)  # G^T W e: (B, N)
+        ewe = (w * em * em).sum(-1)
+        if grouped:
+            # Woodbury per group: R^-1 = W - W E (E^T W E + I / group_var)^-1 E^T W, with E^T W E diagonal
+            B, M, N = G.shape
+            n_groups = int(gidx.max()) + 1 if M else 1
+            wg = torch.where(in_group, w, torch.zeros_like(w))
+            Gwg = G * wg.unsqueeze(-1)
+            a = G.new_zeros(B, n_groups, N).scatter_add_(1, gidx.unsqueeze(-1).expand(B, M, N), Gwg)  # G^T W E
+            sw = w.new_zeros(B, n_groups).scatter_add_(1, gidx, wg)  # E^T W E
+            cw = w.new_zeros(B, n_groups).scatter_add_(1, gidx, wg * em)  # E^T W e
+            shrink = 1.0 / (sw + 1.0 / group_var)  # 0 where group_var = 0 (1 / 0 = inf)
+            H = _sym(H - torch.einsum("bgn,bgm,bg->bnm", a, a, shrink))
+            b = b - torch.einsum("bgn,bg->bn", a, cw * shrink)
+            ewe = ewe - (cw * cw * shrink).sum(-1)
         L = _cholesky(P, "state covariance P")
         C = _cholesky(I + L.transpose(-1, -2) @ H @ L, "information matrix")
         Yinv = _sym(L @ torch.cholesky_solve(L.transpose(-1, -2), C))
         du = (Yinv @ b.unsqueeze(-1)).squeeze(-1)  # = K e
         KG = Yinv @ H
         KRKt = Yinv @ H @ Yinv  # K R K^T with K = Y^-1 G^T W (W R = I on used rows)
-        # e^T S^-1 e = e^T W e - b^T Y^-1 b (Woodbury)
-        d2 = (w * em * em).sum(-1) - (b * du).sum(-1)
+        # e^T S^-1 e = e^T R^-1 e - b^T Y^-1 b (Woodbury)
+        d2 = ewe - (b * du).sum(-1)
     elif form == "innovation":
         Gm = torch.where(used.unsqueeze(-1), G, torch.zeros((), dtype=G.dtype, device=G.device))
         rm = torch.where(used, r, torch.ones_like(r))
+        R_full = torch.diag_embed(rm)
+        if grouped:
+            same = (gidx.unsqueeze(-1) == gidx.unsqueeze(-2)) & in_group.unsqueeze(-1) & in_group.unsqueeze(-2)
+            shared = same.to(R_full.dtype) * (group_var.unsqueeze(-1) if torch.is_tensor(group_var) else group_var)
+            R_full = R_full + shared
         GP = Gm @ P  # (B, M, N)
-        S = _sym(GP @ Gm.transpose(-1, -2) + torch.diag_embed(rm))
+        S = _sym(GP @ Gm.transpose(-1, -2) + R_full)
         C = _cholesky(S, "innovation covariance S")
         KT = torch.cholesky_solve(GP, C)  # S^-1 G P = K^T: (B, M, N)
         K = KT.transpose(-1, -2)
@@ -542,6 +575,8 @@ def _gain_update(u, P, e, G, r, used, form: str):
         KG = K @ Gm
         ru = torch.where(used, r, torch.zeros_like(r))
         KRKt = (K * ru.unsqueeze(-2)) @ KT
+        if grouped:
+            KRKt = KRKt + K @ shared @ KT
         d2 = (em * torch.cholesky_solve(em.unsqueeze(-1), C).squeeze(-1)).sum(-1)
     else:
         raise ValueError(f"form must be 'information' or 'innovation', got {form!r}")
@@ -559,22 +594,43 @@ def _gate_tensor(gate_chi2, B: int, like: torch.Tensor) -> torch.Tensor | None:
     return g.reshape(-1, 1) if g.ndim == 1 else g
 
 
-def _update(u, P, residual, G, r_var, mask, gate_chi2, block, form, iterations=1, r_gain=None) -> UpdateResult:
+def _group_args(B: int, M: int, group, group_var, block: int, like: torch.Tensor):
+    """Checked ``(group (B, M) long, group_var float or (B, 1))``, or ``(None, None)`` when rows are not grouped."""
+    if group is None or group_var is None:
+        return None, None
+    if block != 1:
+        raise ValueError(f"grouped rows need block=1, got block={block}")
+    if group.shape != (B, M) or group.dtype not in (torch.int32, torch.int64):
+        raise ValueError(f"group must be an integer ({B}, {M}) tensor, got {group.dtype} {tuple(group.shape)}")
+    var = _as_tensor(group_var, like.dtype, like.device)
+    if var.ndim > 1 or (var.ndim == 1 and var.shape[0] not in (1, B)) or bool((var < 0).any()):
+        raise ConfigError(None, "group_var must be a non-negative scalar or (B,) tensor")
+    if bool((var == 0).all()):
+        return None, None
+    return group.to(device=like.device, dtype=torch.int64), var.reshape(-1, 1) if var.ndim == 1 else var
+
+
+def _update(
+    u, P, residual, G, r_var, mask, gate_chi2, block, form, iterations=1, r_gain=None, group=None, group_var=None
+) -> UpdateResult:
     """The update; ``r_gain`` (default ``r_var``) are the variances of the gain, ``r_var`` those of
     the NIS and the gate (the two differ under robust reweighting)."""
     B, N = _state_dims(u, P)
     M, valid = _check_measurements(B, N, u, residual, G, r_var, mask, block)
+    group, group_var = _group_args(B, M, group, group_var, block, u)
     e = torch.where(valid, residual, torch.zeros_like(residual))
     r = torch.where(valid, r_var, torch.ones_like(r_var))
     Gv, GP, s = _marginals(P, G, valid)
-    nis = _nis(GP, Gv, s, e, r, valid, block)
+    # a grouped row's marginal variance includes its group's shared error
+    r_marginal = r if group is None else r + torch.where(group >= 0, group_var, 0.0)
+    nis = _nis(GP, Gv, s, e, r_marginal, valid, block)
     del GP, s  # free the (B, M, N) temporary before the gain's own
     gate = _gate_tensor(gate_chi2, B, u)
     gated = valid & (nis > gate) if gate is not None else torch.zeros_like(valid)
     used = valid & ~gated
     if r_gain is not None:
         r = torch.where(valid, r_gain, torch.ones_like(r_gain))
-    u_new, P_new, d2 = _gain_update(u, P, e, Gv, r, used, form)
+    u_new, P_new, d2 = _gain_update(u, P, e, Gv, r, used, form, group, group_var)
     d = torch.sqrt(torch.where(d2 > 0, d2, torch.ones_like(d2))) * (d2 > 0)
     return UpdateResult(
         u=u_new,
@@ -601,6 +657,8 @@ def ekf_update(
     *,
     block: int = 1,
     form: str = "information",
+    group: torch.Tensor | None = None,
+    group_var=None,
 ) -> UpdateResult:
     """Measurement update with a diagonal measurement noise, in information form.
 
@@ -615,6 +673,13 @@ def ekf_update(
     is rejected, and the update uses the remaining rows. The statistic uses the prior covariance, so
     rejecting and updating with the rest is a single pass.
 
+    Grouped rows: the rows that share a ``group`` id share one more error term of variance ``group_var``
+    (an offset common to a group of measurements, such as a dilated outline), so
+    ``R = diag(r_var) + group_var E E^T`` with ``E`` the one-hot groups of the rows used. The gain
+    applies Woodbury per group, ``R^-1 = W - W E (E^T W E + I / group_var)^-1 E^T W`` (``E^T W E`` is
+    diagonal), at the cost of one ``(B, groups, N)`` sum; what a common offset of a group can explain
+    then carries no information. A row's gate and ``nis`` add ``group_var`` to its marginal variance.
+
     Args:
         u: predicted mean ``(B, N)``.
         P: predicted covariance ``(B, N, N)``, positive definite.
@@ -628,6 +693,9 @@ def ekf_update(
         block: rows per measurement for gating and ``nis`` (1 or 2 typically); must divide ``M``. A block
             with an invalid row is tested on its valid rows only.
         form: ``"information"`` (default) or ``"innovation"`` (the textbook reference, for ``M <~ N``).
+        group: ``(B, M)`` integer group of every row, negative for a row in no group; None: no groups.
+            Needs ``block=1``.
+        group_var: the variance shared within a group, a float or ``(B,)``, >= 0 (0: independent rows).
 
     Returns:
         :class:`UpdateResult`.
@@ -640,7 +708,7 @@ def ekf_update(
         >>> res.u
         tensor([[0.0000, 0.5000]], dtype=torch.float64)
     """
-    return _update(u, P, residual, G, r_var, mask, gate_chi2, block, form)
+    return _update(u, P, residual, G, r_var, mask, gate_chi2, block, form, group=group, group_var=group_var)
 
 
 @_no_autocast
@@ -654,12 +722,15 @@ def innovation_form_update(
     gate_chi2=None,
     *,
     block: int = 1,
+    group: torch.Tensor | None = None,
+    group_var=None,
 ) -> UpdateResult:
     """Textbook update: ``S = G P G^T + R`` (Cholesky), ``K = P G^T S^-1``, Joseph-form covariance.
 
-    Same arguments and result as :func:`ekf_update`; ``O(M^3)``, kept as a reference and for small ``M``.
+    Same arguments and result as :func:`ekf_update` (with groups, ``R`` is formed densely);
+    ``O(M^3)``, kept as a reference and for small ``M``.
     """
-    return _update(u, P, residual, G, r_var, mask, gate_chi2, block, "innovation")
+    return _update(u, P, residual, G, r_var, mask, gate_chi2, block, "innovation", group=group, group_var=group_var)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -795,6 +866,7 @@ def iterated_update(
     form: str = "information",
     tol: float | None = None,
     huber: float | None = None,
+    group_var=None,
 ) -> UpdateResult:
     """Iterated EKF: Gauss-Newton on ``|u - u_pred|^2_{P^-1} + |z - g(u)|^2_{R^-1}``.
 
@@ -808,8 +880,9 @@ def iterated_update(
     Args:
         u_pred: predicted mean ``(B, N)``.
         P_pred: predicted covariance ``(B, N, N)``.
-        measure: ``u (B, N) -> (residual (B, M), G (B, M, N), r_var (B, M), mask (B, M) bool)`` at ``u``;
-            ``M`` may change between calls.
+        measure: ``u (B, N) -> (residual (B, M), G (B, M, N), r_var (B, M), mask (B, M) bool)`` at ``u``,
+            optionally with a fifth output, the rows' ``group (B, M)`` (see :func:`ekf_update`); ``M``
+            may change between calls.
         iterations: maximum number of linearisations (>= 1).
         gate_chi2: gate threshold, see :func:`ekf_update`.
         lower: lower joint limits ``(D,)`` or ``(B, D)``, or None.
@@ -823,6 +896,8 @@ def iterated_update(
             ``e`` (``r_var / w``) in the gain: iteratively reweighted least squares, which keeps the
             quadratic cost for inliers and bounds the pull of a wrong match or a local shape error. The
             gate and the NIS use the unweighted variances.
+        group_var: the variance shared by the rows of a group (see :func:`ekf_update`), a float or
+            ``(B,)``; used where ``measure`` returns groups.
 
     Returns:
         :class:`UpdateResult` of the last linearisation (``innovation`` is its pseudo-innovation).
@@ -839,7 +914,8 @@ def iterated_update(
     u_i = u_pred
     res = None
     for it in range(iterations):
-        residual, G, r_var, mask = measure(u_i)
+        residual, G, r_var, mask, *rest = measure(u_i)
+        group = rest[0] if rest else None
         if G.ndim != 3 or G.shape[:1] != (B,) or G.shape[-1] != N:
             raise ValueError(f"measure must return G of shape ({B}, M, {N}), got {tuple(G.shape)}")
         if mask is None:
@@ -848,7 +924,10 @@ def iterated_update(
         pseudo = residual - (valid_g @ (u_pred - u_i).unsqueeze(-1)).squeeze(-1)
         # the gate and the NIS keep the measurement variances: reweighting only bounds the pull of a row
         r_gain = huber_variance(residual, r_var, huber) if huber is not None else None
-        res = _update(u_pred, P_pred, pseudo, G, r_var, mask, gate_chi2, block, form, iterations=it + 1, r_gain=r_gain)
+        res = _update(
+            u_pred, P_pred, pseudo, G, r_var, mask, gate_chi2, block, form, iterations=it + 1, r_gain=r_gain,
+            group=group, group_var=group_var,
+        )
         u_next = _clamp_mean(res.u, lo, hi)[0] if limited else res.u
         step = (u_next - u_i).abs().max() if tol is not None else None
         last = it == iterations - 1 or (tol is not None and float(step) <= tol)
