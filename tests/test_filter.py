@@ -17,6 +17,7 @@ from torchtrack.filter import (
     EKFState,
     UpdateResult,
     apply_joint_limits,
+    cancellation_damping,
     discretize,
     ekf_predict,
     ekf_update,
@@ -230,6 +231,63 @@ def test_grouped_rows_reject_bad_settings():
         ekf_update(u, P, e, G, r, group=group[:, :4], group_var=1.0)
     with pytest.raises(ConfigError):
         ekf_update(u, P, e, G, r, group=group, group_var=-1.0)
+
+
+def test_cancellation_damping_against_its_definition():
+    torch.manual_seed(4)
+    # two states observed alike (correlation rho) and an independent one: only their difference is damped
+    rho, lam = 0.9, 2.0
+    H = torch.tensor([[4.0, rho * 6.0, 0.0], [rho * 6.0, 9.0, 0.0], [0.0, 0.0, 5.0]], dtype=F64)[None]
+    D = cancellation_damping(H, lam)[0]
+    diff = torch.tensor([1 / 2.0, -1 / 3.0, 0.0], dtype=F64)  # S^-1 (1, -1, 0): the cancelling combination
+    same = torch.tensor([1 / 2.0, 1 / 3.0, 0.0], dtype=F64)
+    torch.testing.assert_close(diff @ D @ diff, torch.tensor(2 * lam * rho, dtype=F64))
+    torch.testing.assert_close(same @ D @ same, torch.tensor(0.0, dtype=F64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(D[2], torch.zeros(3, dtype=F64), atol=1e-12, rtol=0)
+    # random information with unobserved states (zero rows, like the velocities): the definition, by numpy
+    X = torch.randn(3, 9, 6, dtype=F64)
+    H = torch.zeros(3, 8, 8, dtype=F64)
+    H[:, 2:, 2:] = X.transpose(-1, -2) @ X
+    lam = torch.tensor([0.5, 1.0, 0.0], dtype=F64)
+    D = cancellation_damping(H, lam)
+    for b in range(3):
+        h = H[b, 2:, 2:].numpy()
+        sd = np.sqrt(np.diag(h))
+        w, V = np.linalg.eigh(h / np.outer(sd, sd))
+        ref = np.zeros((8, 8))
+        ref[2:, 2:] = float(lam[b]) * np.outer(sd, sd) * (V @ np.diag(np.clip(1 - w, 0, None)) @ V.T)
+        np.testing.assert_allclose(D[b].numpy(), ref, rtol=1e-9, atol=1e-10)
+        assert float(torch.linalg.eigvalsh(D[b]).min()) > -1e-10
+
+
+def test_search_damping_steps_then_a_plain_last_update():
+    # a linear measurement: the last (undamped) linearisation gives the plain update from any point, and
+    # the damped first step is u_pred + (P^-1 + H + D)^-1 G^T W e
+    torch.manual_seed(5)
+    u, P, e, G, r = random_problem(B=2, N=6, M=30)
+    G[:, :, :3] = 0.0  # the velocities are not measured, as in the tracker
+    G[:, :, 4] = G[:, :, 3] + 0.05 * G[:, :, 4]  # states 3 and 4 observed almost only together
+    z = e + (G @ u.unsqueeze(-1)).squeeze(-1)
+    seen = []
+
+    def measure(x):
+        seen.append(x.clone())
+        return z - (G @ x.unsqueeze(-1)).squeeze(-1), G, r, torch.ones_like(r, dtype=torch.bool)
+
+    res = iterated_update(u, P, measure, iterations=2, search_damping=1.0)
+    plain = ekf_update(u, P, e, G, r)
+    torch.testing.assert_close(res.u, plain.u, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(res.P, plain.P, rtol=1e-9, atol=1e-9)
+    H = G.transpose(-1, -2) @ (G / r.unsqueeze(-1))
+    b = (G.transpose(-1, -2) @ (e / r).unsqueeze(-1)).squeeze(-1)
+    Y = torch.linalg.inv(P) + H + cancellation_damping(H, 1.0)
+    step = u + torch.linalg.solve(Y, b.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(seen[1], step, rtol=1e-8, atol=1e-9)
+    # the damped step keeps the nearly unobserved difference of states 3 and 4 nearer the prediction
+    diff = lambda x: (x[:, 3] - x[:, 4]) - (u[:, 3] - u[:, 4])  # noqa: E731
+    assert bool((diff(seen[1]).abs() < diff(plain.u).abs()).all())
+    with pytest.raises(ValueError, match="information"):
+        iterated_update(u, P, measure, iterations=2, search_damping=1.0, form="innovation")
 
 
 # --------------------------------------------------------------------------------------------------------

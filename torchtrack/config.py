@@ -59,6 +59,12 @@ class FilterSettings:
             points of one part in one camera (its outline dilated or eroded by the part's radius error,
             the silhouette threshold or blur), pixels. The update marginalises it, so the pose is not
             bent to explain a thicker or thinner outline. 0 treats every point as independent.
+        search_damping: damping of the update's linearisations before the last (which only choose where
+            the model is projected again and the internal contours are searched) along the combinations
+            of joints that the outlines observe only by cancellation, such as a forearm's pitch while it
+            crosses the torso: there an outline's shape error moves the estimate far and the search then
+            locks on to the wrong edges. 0 (off): on mocap it raised the fingertip means by 15-20 %; on
+            twoarm 1 brought the left fingertip's max from 13 to 5 mm.
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
@@ -72,6 +78,7 @@ class FilterSettings:
     lost_support: float = field(default=0.6, metadata=_range(0.0, 1.0))
     huber: float = field(default=1.5, metadata=_range(0.0, 100.0))
     common_offset_std_px: float = field(default=0.5, metadata=_range(0.0, 100.0))
+    search_damping: float = field(default=0.0, metadata=_range(0.0, 1e3))
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ FrameSource = Callable[[int], Sequence[Sequence[torch.Tensor | str]]]
 PER_BATCH_SETTINGS: dict[str, tuple[str, ...]] = {
     "filter": (
         "damping", "acc_std", "meas_std_px", "init_q_std", "init_qdot_std", "gate_chi2", "lost_nis", "lost_support",
-        "huber", "common_offset_std_px",
+        "huber", "common_offset_std_px", "search_damping",
     ),
     "matching": ("eps_scale", "max_distance_px"),
     "evidence": ("unsupported_weight",),
@@ -228,6 +228,7 @@ class Tracker:
             huber = torch.where(huber > 0, huber, torch.full_like(huber, float("inf")))
         self.huber = huber if torch.is_tensor(huber) or huber > 0 else None
         self.offset_var = _per_batch(self.configs, "filter", "common_offset_std_px", like, square=True)
+        self.search_damping = _per_batch(self.configs, "filter", "search_damping", like)
         self.eps_scale = _per_batch(self.configs, "matching", "eps_scale", like)
         self.max_distance_px = _per_batch(self.configs, "matching", "max_distance_px", like)
         ev = self.config.evidence
@@ -498,6 +499,7 @@ class Tracker:
         return iterated_update(
             predicted.u, predicted.P, measure, iterations=self.config.filter.iterations, gate_chi2=self.gate_chi2,
             lower=self.model.lower, upper=self.model.upper, huber=self.huber, group_var=self.offset_var,
+            search_damping=self.search_damping,
         )
 
     # -- the loop ----------------------------------------------------------------------------------

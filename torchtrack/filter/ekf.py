@@ -19,7 +19,8 @@ The pure functions are
   noise, optionally plus an error shared by each group of rows), Joseph-form covariance, masks and
   Mahalanobis gating;
 * :func:`innovation_form_update` -- the textbook ``S = G P G^T + R`` reference;
-* :func:`iterated_update` -- the iterated EKF (projected Gauss-Newton on the MAP objective);
+* :func:`iterated_update` -- the iterated EKF (projected Gauss-Newton on the MAP objective), its search
+  steps optionally damped by :func:`cancellation_damping`;
 * :func:`apply_joint_limits` -- clamps ``q`` to its limits with a truncated-Gaussian covariance;
 * :func:`riccati_integrate` -- RK4 of the paper's continuous Riccati equation.
 """
@@ -46,6 +47,7 @@ __all__ = [
     "innovation_form_update",
     "iterated_update",
     "huber_variance",
+    "cancellation_damping",
     "apply_joint_limits",
     "truncated_variance_ratio",
 ]
@@ -517,11 +519,38 @@ def _nis(GP, G, s, e, r, valid, block: int) -> torch.Tensor:
     return torch.where(valid, nis, torch.zeros_like(nis))
 
 
-def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None):
+def cancellation_damping(H: torch.Tensor, lam) -> torch.Tensor:
+    """Levenberg-Marquardt damping of the combinations of states that ``H`` observes only by cancellation.
+
+    With ``H = S C S`` (``S = diag(H)^1/2``, ``C`` the correlation matrix of ``H``) the damping is
+    ``lam S (I - C)_+ S``, ``(.)_+`` the positive semi-definite part. A state that no other is
+    correlated with is not damped at all; two states each well observed whose difference is not (a
+    correlation ``rho`` close to 1) get about ``lam rho`` times their information along that difference,
+    and none along their sum. Marquardt's ``lam diag(H)`` would damp every direction.
+
+    Args:
+        H: ``(B, N, N)`` symmetric positive semi-definite information.
+        lam: a float or ``(B,)``, >= 0.
+
+    Returns:
+        ``(B, N, N)`` symmetric positive semi-definite.
+    """
+    s = H.diagonal(dim1=-2, dim2=-1).clamp_min(0.0).sqrt()
+    ok = s > 0
+    inv = torch.where(ok, 1.0 / torch.where(ok, s, torch.ones_like(s)), torch.zeros_like(s))
+    C = H * inv.unsqueeze(-1) * inv.unsqueeze(-2) + torch.diag_embed((~ok).to(H.dtype))  # unobserved: C_jj = 1
+    lam_c, V = torch.linalg.eigh(_sym(C))
+    pos = (V * (1.0 - lam_c).clamp_min(0.0).unsqueeze(-2)) @ V.transpose(-1, -2)
+    lam = _as_tensor(lam, H.dtype, H.device)
+    return _sym(lam.reshape(-1, 1, 1) * s.unsqueeze(-1) * pos * s.unsqueeze(-2))
+
+
+def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None, damping=None):
     """One linear update on the rows ``used`` (others carry exactly zero weight). Returns ``(u, P, d2)``.
 
     ``group`` (B, M) and ``group_var`` (a float or ``(B, 1)``): the noise is ``R = diag(r) + group_var E E^T``
-    with ``E`` the one-hot groups of the used rows (a negative group: none).
+    with ``E`` the one-hot groups of the used rows (a negative group: none). ``damping``: the factor of
+    :func:`cancellation_damping` added to the information (a search step: its covariance means nothing).
     """
     # G and r are finite everywhere here (invalid rows were zeroed / set to 1 by the caller)
     em = torch.where(used, e, torch.zeros_like(e))
@@ -550,6 +579,8 @@ def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None):
             H = _sym(H - torch.einsum("bgn,bgm,bg->bnm", a, a, shrink))
             b = b - torch.einsum("bgn,bg->bn", a, cw * shrink)
             ewe = ewe - (cw * cw * shrink).sum(-1)
+        if damping is not None:
+            H = H + cancellation_damping(H, damping)
         L = _cholesky(P, "state covariance P")
         C = _cholesky(I + L.transpose(-1, -2) @ H @ L, "information matrix")
         Yinv = _sym(L @ torch.cholesky_solve(L.transpose(-1, -2), C))
@@ -559,6 +590,8 @@ def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None):
         # e^T S^-1 e = e^T R^-1 e - b^T Y^-1 b (Woodbury)
         d2 = ewe - (b * du).sum(-1)
     elif form == "innovation":
+        if damping is not None:
+            raise ValueError("a damped step needs form='information'")
         Gm = torch.where(used.unsqueeze(-1), G, torch.zeros((), dtype=G.dtype, device=G.device))
         rm = torch.where(used, r, torch.ones_like(r))
         R_full = torch.diag_embed(rm)
@@ -611,7 +644,8 @@ def _group_args(B: int, M: int, group, group_var, block: int, like: torch.Tensor
 
 
 def _update(
-    u, P, residual, G, r_var, mask, gate_chi2, block, form, iterations=1, r_gain=None, group=None, group_var=None
+    u, P, residual, G, r_var, mask, gate_chi2, block, form, iterations=1, r_gain=None, group=None, group_var=None,
+    damping=None,
 ) -> UpdateResult:
     """The update; ``r_gain`` (default ``r_var``) are the variances of the gain, ``r_var`` those of
     the NIS and the gate (the two differ under robust reweighting)."""
@@ -630,7 +664,7 @@ def _update(
     used = valid & ~gated
     if r_gain is not None:
         r = torch.where(valid, r_gain, torch.ones_like(r_gain))
-    u_new, P_new, d2 = _gain_update(u, P, e, Gv, r, used, form, group, group_var)
+    u_new, P_new, d2 = _gain_update(u, P, e, Gv, r, used, form, group, group_var, damping)
     d = torch.sqrt(torch.where(d2 > 0, d2, torch.ones_like(d2))) * (d2 > 0)
     return UpdateResult(
         u=u_new,
@@ -838,6 +872,10 @@ def apply_joint_limits(
 # ----------------------------------------------------------------------------------------------------------
 # iterated EKF
 # ----------------------------------------------------------------------------------------------------------
+def _any_positive(x) -> bool:
+    return bool((torch.as_tensor(x) > 0).any())
+
+
 def huber_variance(residual: torch.Tensor, r_var: torch.Tensor, c: float) -> torch.Tensor:
     """Row variances reweighted by Huber's weight: ``r_var / min(1, c / |residual / sqrt(r_var)|)``.
 
@@ -867,6 +905,7 @@ def iterated_update(
     tol: float | None = None,
     huber: float | None = None,
     group_var=None,
+    search_damping=0.0,
 ) -> UpdateResult:
     """Iterated EKF: Gauss-Newton on ``|u - u_pred|^2_{P^-1} + |z - g(u)|^2_{R^-1}``.
 
@@ -898,6 +937,11 @@ def iterated_update(
             gate and the NIS use the unweighted variances.
         group_var: the variance shared by the rows of a group (see :func:`ekf_update`), a float or
             ``(B,)``; used where ``measure`` returns groups.
+        search_damping: the factor of :func:`cancellation_damping` (a float or ``(B,)``) in every
+            linearisation but the last, whose steps only choose where to linearise next (and, in the
+            tracker, where to search the images again): a combination of states that the measurements
+            observe only by cancellation moves little from the prediction there. The last update is the
+            plain one. 0: Gauss-Newton throughout. Needs ``form="information"``.
 
     Returns:
         :class:`UpdateResult` of the last linearisation (``innovation`` is its pseudo-innovation).
@@ -924,9 +968,10 @@ def iterated_update(
         pseudo = residual - (valid_g @ (u_pred - u_i).unsqueeze(-1)).squeeze(-1)
         # the gate and the NIS keep the measurement variances: reweighting only bounds the pull of a row
         r_gain = huber_variance(residual, r_var, huber) if huber is not None else None
+        damp = search_damping if it < iterations - 1 and _any_positive(search_damping) else None
         res = _update(
             u_pred, P_pred, pseudo, G, r_var, mask, gate_chi2, block, form, iterations=it + 1, r_gain=r_gain,
-            group=group, group_var=group_var,
+            group=group, group_var=group_var, damping=damp,
         )
         u_next = _clamp_mean(res.u, lo, hi)[0] if limited else res.u
         step = (u_next - u_i).abs().max() if tol is not None else None
