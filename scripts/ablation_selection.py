@@ -21,6 +21,7 @@ time per frame with the share of it spent selecting cameras.
     python scripts/ablation_selection.py --cases twoarm --frames 60
     python scripts/ablation_selection.py --seeds 0 1 2                    # three sessions per case
     python scripts/ablation_selection.py --methods all active "active:max_cameras=2" "active:min_observability=0.2"
+    python scripts/ablation_selection.py --config damped.toml    # over a config ([filter] search_damping = 1)
 
 A method is ``NAME[:key=value,...]``: the keys are ``[selection]`` settings, except
 ``min_observability`` and ``keep_observant`` (keywords of :class:`torchtrack.selection.CameraSelector`).
@@ -102,14 +103,14 @@ def _parse_method(spec: str) -> tuple[str, dict, dict]:
     return spec, sel, kw
 
 
-def _track(session: Path, out: Path, sel: dict, selector_kw: dict) -> dict:
-    """Track one session with the given selection settings; run info and tracking seconds."""
+def _track(session: Path, out: Path, sel: dict, selector_kw: dict, base) -> dict:
+    """Track one session with the given selection settings over the config ``base``; run info and
+    tracking seconds."""
     import torchtrack.tracker as tracker_module
-    from torchtrack.config import TrackerConfig
     from torchtrack.pipeline import track_sessions
     from torchtrack.selection import CameraSelector
 
-    cfg = TrackerConfig().replace(selection=sel, output={"progress": False, "tensorboard": False})
+    cfg = base.replace(selection=sel, output={"progress": False, "tensorboard": False})
     saved = tracker_module.CameraSelector
     if selector_kw:  # a selector setting that has no config key yet
         tracker_module.CameraSelector = functools.partial(CameraSelector, **selector_kw)
@@ -188,9 +189,13 @@ def main(argv=None) -> int:
     p.add_argument("--full", action="store_true", help="the protocols' full lengths")
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="session seeds (motion perturbation, shape error, noise); several give a summary")  # fmt: skip
+    p.add_argument("--config", help="tracker config TOML under the methods' settings (default: the defaults)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", help="also write the rows here")
     args = p.parse_args(argv)
+    from torchtrack.config import load_config
+
+    base = load_config(args.config)
     torch.set_num_threads(args.threads)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -206,7 +211,7 @@ def main(argv=None) -> int:
                 label, sel, kw = _parse_method(spec)
                 folder = label.replace(":", "_").replace(",", "_")
                 out = work / "results" / session.name / folder
-                info = _track(session, out, sel, kw)
+                info = _track(session, out, sel, kw, base)
                 rows.append({"seed": seed, **_row(case.name, label, session, out, info)})
                 r = rows[-1]
                 print(f"  {label:<30} tip {r['tip_mean_mm']:.2f}/{r['tip_max_mm']:.2f} mm, joints "

@@ -229,7 +229,7 @@ def test_batched_settings_equal_single_runs(sessions, tmp_path):
         base,
         base.replace(filter={"acc_std": 20.0, "damping": 3.0, "meas_std_px": 2.0, "init_q_std": 0.04,
                              "init_qdot_std": 1.0, "gate_chi2": 9.0, "lost_nis": 20.0, "lost_support": 0.5,
-                             **({"huber": 3.0} if hasattr(base.filter, "huber") else {})},
+                             "huber": 3.0, "common_offset_std_px": 1.5, "search_damping": 0.5},
                      matching={"eps_scale": 0.7, "max_distance_px": 12.0}),
         base.replace(filter={"acc_std": 150.0}, evidence={"unsupported_weight": 0.8}),  # evidence of its own
     ]

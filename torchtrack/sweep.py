@@ -27,7 +27,8 @@ A sweep file names the sessions, a base config and the settings to try::
 Any key of :mod:`torchtrack.config` may be swept (``group.key``); every setting is validated
 by the config's own checks before any work starts. Settings that differ only in
 :data:`~torchtrack.tracker.PER_BATCH_SETTINGS` (the filter's noise levels, damping, initial
-spreads, gates and lost thresholds, the matching's ``eps_scale`` and ``max_distance_px``, the
+spreads, gates, lost thresholds, Huber threshold, common outline offset and search damping, the
+matching's ``eps_scale`` and ``max_distance_px``, the
 evidence's ``unsupported_weight``) are tracked together as one batch, in which every session's
 frames are decoded once and its image evidence shared; the others become separate runs.
 
