@@ -210,8 +210,8 @@ class UpdateResult:
         n_used: number of rows used ``(B,)`` (int64).
         gated: rows that were valid but rejected by the gate ``(B, M)`` bool.
         nis: normalised innovation squared per row ``(B, M)``: ``e_i^2 / s_i`` with the marginal
-            ``s_i = g_i P g_i^T + r_i`` (plus ``group_var`` for a grouped row; with ``block=k``: the k-row block's ``e^T S_blk^-1 e``, repeated on
-            its rows); zero on invalid rows.
+            ``s_i = g_i P g_i^T + r_i`` (plus ``group_var`` for a grouped row; with ``block=k``: the k-row
+            block's ``e^T S_blk^-1 e``, repeated on its rows); zero on invalid rows.
         used: rows used by the update ``(B, M)`` bool (valid and not gated).
         iterations: number of linearisations performed (1 for :func:`ekf_update`).
     """
