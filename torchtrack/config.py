@@ -63,7 +63,7 @@ class FilterSettings:
             the model is projected again and the internal contours are searched) along the combinations
             of joints that the outlines observe only by cancellation, such as a forearm's pitch while it
             crosses the torso: there an outline's shape error moves the estimate far and the search then
-            locks on to the wrong edges. 0 (off): on mocap it raised the fingertip means by 15-20 %; on
+            locks on to the wrong edges. 0 (off): on mocap it raised the fingertip means by up to 20 %; on
             twoarm 1 brought the left fingertip's max from 13 to 5 mm.
     """
 
