@@ -215,3 +215,67 @@ def test_match_points_agrees_with_a_loop_over_candidates(dtype):
     exact = (obs.z - torch.gather(app.uv, 2, ref_node.unsqueeze(-1).expand(B, C, S, 2))).norm(dim=-1)
     atol = 1e-3 if dtype == torch.float32 else 1e-9
     assert torch.allclose(m.distance[ref_valid].double(), exact[ref_valid], atol=atol)
+
+
+def test_segments_cross_triangles_against_trimesh_ray_casts():
+    """The camera-frame Moller-Trumbore test against trimesh's ray casts, on closed meshes in front of
+    the origin: a segment crosses a mesh exactly when the first crossing of its ray comes before its end."""
+    import numpy as np
+    import trimesh
+
+    from torchtrack.appearance import segments_cross_triangles
+
+    rng = np.random.default_rng(0)
+    for mesh in (trimesh.creation.cylinder(radius=0.05, height=0.4, sections=24), trimesh.creation.icosphere(2, 0.1)):
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(0.7, [1.0, 0.3, 0.0]))
+        mesh.apply_translation([0.02, -0.03, 1.0])
+        inside_box = mesh.bounds[0] + rng.random((300, 3)) * np.ptp(mesh.bounds, 0)
+        targets = np.concatenate([mesh.sample(300, seed=1), inside_box])
+        t_max = rng.uniform(0.3, 1.3, len(targets))
+        tri = torch.tensor(mesh.triangles, dtype=torch.float64)
+        got = segments_cross_triangles(
+            torch.tensor(targets), torch.tensor(t_max), tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        )
+        locs, ray, _ = mesh.ray.intersects_location(np.zeros_like(targets), targets, multiple_hits=True)
+        first = np.full(len(targets), np.inf)
+        np.minimum.at(first, ray, np.linalg.norm(locs, axis=1) / np.linalg.norm(targets[ray], axis=1))
+        clear = np.abs(first - t_max) > 1e-6  # leave out segments that end on the surface itself
+        assert clear.sum() > 500 and 0 < (first < t_max)[clear].sum() < clear.sum()
+        np.testing.assert_array_equal(got.numpy()[clear], (first < t_max)[clear])
+
+
+def test_exact_self_occlusion_uncovers_the_rims_of_an_inclined_limb(scene):
+    """A cylinder seen 20 degrees off its axis: the closed depth buffer hides rim nodes that its own
+    front does not cover. The exact test uncovers them, and trimesh's ray casts agree that nothing of
+    the part lies 1.5 radii in front of any uncovered node; seen end-on, the far rims stay hidden."""
+    import numpy as np
+    import trimesh
+
+    model, _ = scene
+    eye = 1.0 * np.array([0.0, math.sin(0.35), math.cos(0.35)])
+    cams = Cameras.look_at(["tilt"], [eye.tolist()], [[0.0, 0.0, 0.0]], up=(1.0, 0.0, 0.0), size=(320, 240),
+                           focal=400.0)
+    q = torch.zeros(1, 1, dtype=torch.float64)
+    coarse = synthesize_appearance(model, cams, q)
+    exact = synthesize_appearance(model, cams, q, exact_self_occlusion=True)
+    assert not bool((coarse.visible & ~exact.visible).any())  # the exact test only uncovers
+    uncovered = (exact.visible & ~coarse.visible)[0, 0]
+    assert int(uncovered.sum()) >= 10 and int((exact.contour & ~coarse.contour).sum()) >= 10
+    pose = model.link_poses(q)[0, model.link_names.index("rod")].numpy()
+    mesh = model.part_meshes["rod"].copy()
+    mesh.apply_transform(pose)
+    x = exact.x[0, uncovered].numpy()
+    locs, ray, _ = trimesh.Trimesh(mesh.vertices, mesh.faces).ray.intersects_location(
+        np.repeat(eye[None], len(x), 0), x - eye, multiple_hits=True
+    )
+    depth_along = np.linalg.norm(locs - eye, axis=1)
+    node_dist = np.linalg.norm(x - eye, axis=1)[ray]
+    assert not bool((depth_along < node_dist - 1.5 * R * 1.01).any())
+    # seen along its axis, nothing of the far rings is uncovered
+    near = 0.2
+    end = Cameras.look_at(["end"], [[0.0, 0.0, near + LENGTH / 2]], [[0.0, 0.0, 0.0]], up=(0.0, 1.0, 0.0),
+                          size=(320, 240), focal=100.0)
+    app = synthesize_appearance(model, end, q, exact_self_occlusion=True)
+    side = app.n_cam[0, 0, :, 2].abs() < 0.5
+    deep = side & (app.depth[0, 0] > near + 2 * R)
+    assert int(deep.sum()) > 100 and not bool(app.visible[0, 0][deep].any())

@@ -7,7 +7,8 @@ force. Occlusion uses a coarse per-part depth buffer splatted from the part mesh
 vertices and face centroids: a node is hidden when another part lies nearer to the
 camera in its cell; a visible contour node whose outward side is covered by another
 part lies on an *internal* edge, not on the silhouette outline, and is not matched to
-outline points either.
+outline points either. Optionally, the rim nodes that the buffer hides behind their own part
+are decided exactly, by the ray from the camera against the part's triangles.
 """
 
 from __future__ import annotations
@@ -31,19 +32,27 @@ class OccluderPoints:
         part: (M,) index into ``model.part_names``.
         half_width: (P,) half the second-largest principal extent of every part: how far its front
             surface may lie in front of its rim (a forearm's radius, half a torso's width).
+        triangles: per part, ``(v0, e1, e2)``, each (F, 3): the triangles of its mesh in the frame of
+            its link, as a corner and two edge vectors (for exact ray casts against the part).
+        triangle_link: (P,) index into ``model.link_names`` of the link each part's triangles move with.
     """
 
     points: torch.Tensor
     link: torch.Tensor
     part: torch.Tensor
     half_width: torch.Tensor
+    triangles: tuple[tuple[torch.Tensor, torch.Tensor, torch.Tensor], ...]
+    triangle_link: torch.Tensor
 
     @classmethod
     def from_model(cls, model, max_per_part: int = 2500) -> OccluderPoints:
-        pts, links, parts, half = [], [], [], []
+        pts, links, parts, half, tris = [], [], [], [], []
+        dtype, device = model.nodes_local.dtype, model.nodes_local.device
         for p, name in enumerate(model.part_names):
             mesh = model.part_meshes[name]
             v = np.asarray(mesh.vertices, dtype=np.float64)
+            tri = torch.as_tensor(np.array(mesh.triangles, dtype=np.float64), dtype=dtype, device=device)
+            tris.append((tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
             axes = np.linalg.svd(v - v.mean(0), full_matrices=False)[2] if len(v) >= 3 else np.eye(3)
             extent = np.sort(np.ptp(v @ axes.T, axis=0))[::-1] if len(v) else np.zeros(3)
             half.append(0.5 * float(extent[1]))
@@ -54,12 +63,14 @@ class OccluderPoints:
             pts.append(s)
             links.append(np.full(len(s), model.link_names.index(name)))
             parts.append(np.full(len(s), p))
-        dtype, device = model.nodes_local.dtype, model.nodes_local.device
+        tri_link = [model.link_names.index(name) for name in model.part_names]
         return cls(
             torch.as_tensor(np.concatenate(pts), dtype=dtype, device=device),
             torch.as_tensor(np.concatenate(links), device=device),
             torch.as_tensor(np.concatenate(parts), device=device),
             torch.as_tensor(half, dtype=dtype, device=device),
+            tuple(tris),
+            torch.as_tensor(tri_link, dtype=torch.long, device=device),
         )
 
 
@@ -126,6 +137,67 @@ def _min_filter3(x: torch.Tensor) -> torch.Tensor:
     return out.view(x.shape)
 
 
+def segments_cross_triangles(
+    direction: torch.Tensor, t_max: torch.Tensor, v0: torch.Tensor, e1: torch.Tensor, e2: torch.Tensor
+) -> torch.Tensor:
+    """Whether each segment ``t * direction``, ``0 < t < t_max``, from the origin crosses a triangle.
+
+    Moller-Trumbore with the origin at 0, which leaves four terms per triangle: with ``s = -v0``,
+    ``det = d . (e2 x e1)``, ``u det = d . (e2 x s)``, ``v det = d . (s x e1)`` and
+    ``t det = e2 . (s x e1)``; every ray against every triangle is then three ``(K, 3) @ (3, F)``
+    products.
+
+    Args:
+        direction: (K, 3) rays from the origin (a camera centre).
+        t_max: (K,) the far end of each segment, in units of ``direction``.
+        v0, e1, e2: (F, 3) triangles as a corner and the two edge vectors from it, in the rays' frame.
+
+    Returns:
+        (K,) bool.
+    """
+    a = torch.linalg.cross(e2, e1)  # minus the triangle's normal
+    # a segment from outside a closed part into it enters through a face turned towards the origin
+    front = (a * v0).sum(-1) > 0
+    v0, e1, e2, a = v0[front], e1[front], e2[front], a[front]
+    s = -v0
+    q = torch.linalg.cross(s, e1)
+    det = direction @ a.T  # (K, F)
+    sign = torch.sign(det)
+    u = (direction @ torch.linalg.cross(e2, s).T) * sign
+    v = (direction @ q.T) * sign
+    t = (e2 * q).sum(-1) * sign  # (K, F): t det |det| / det
+    mag = det.abs()
+    hit = (mag > 0) & (u >= 0) & (v >= 0) & (u + v <= mag) & (t > 0) & (t < t_max.unsqueeze(-1) * mag)
+    return hit.any(-1)
+
+
+def _self_blocked(occluders: OccluderPoints, cameras, poses, node_part, ask, Xc, self_tol):
+    """(B, C, N): for the nodes ``ask`` (B, C, N), whether the ray from the camera crosses the node's own
+    part more than ``self_tol`` (N,) nearer than the node: exact, against the part's triangles, in the
+    frame of the camera (one small product per camera, batch element and part that has such nodes)."""
+    b, c, n = ask.nonzero(as_tuple=True)
+    out = torch.zeros_like(ask)
+    if len(n) == 0:
+        return out
+    part = node_part[n]
+    d = Xc[b, c, n]  # (K, 3) rays from the camera centre to the nodes
+    t_max = 1.0 - self_tol[n] / d[:, 2]  # depth is linear along such a ray
+    C, P = ask.shape[1], len(occluders.triangles)
+    key = (b * C + c) * P + part
+    blocked = torch.zeros_like(n, dtype=torch.bool)
+    R_cam, t_cam = cameras.R.to(Xc), cameras.t.to(Xc)
+    for g in key.unique().tolist():
+        k = (key == g).nonzero().squeeze(1)
+        bb, cc, pp = g // (C * P), (g // P) % C, g % P
+        T = poses[bb, occluders.triangle_link[pp]]
+        R = R_cam[cc] @ T[:3, :3]  # link frame -> camera frame
+        t = R_cam[cc] @ T[:3, 3] + t_cam[cc]
+        v0, e1, e2 = occluders.triangles[pp]
+        blocked[k] = segments_cross_triangles(d[k], t_max[k], v0.to(Xc) @ R.T + t, e1.to(Xc) @ R.T, e2.to(Xc) @ R.T)
+    out[b, c, n] = blocked
+    return out
+
+
 def synthesize_appearance(
     model,
     cameras,
@@ -140,6 +212,7 @@ def synthesize_appearance(
     roi_margin_px: int = 40,
     inner_gap: float = 0.05,
     inner_cos: float = 0.15,
+    exact_self_occlusion: bool = False,
     reuse: Appearance | None = None,
 ) -> Appearance:
     """Project the model for states ``q`` into every camera and find its occluding contours.
@@ -160,6 +233,10 @@ def synthesize_appearance(
             the two surfaces blend and show no edge).
         inner_cos: internal-contour nodes have |n . ray| below this (nearer the exact rim than
             ``contour_cos``: their own image position is searched, not matched).
+        exact_self_occlusion: decide the rim nodes that the depth buffer hides behind their own part
+            (and that would lie on the outline) by casting the ray from the camera against the part's
+            triangles; the buffer's closing takes the part's front from about three cells and so hides
+            the rims of a limb inclined towards the camera.
         reuse: an appearance computed at a nearby state (the prediction) whose visibility, contour
             and region masks are kept: only positions, normals and Jacobians are recomputed. The
             iterated update uses this between its linearisations.
@@ -228,15 +305,8 @@ def synthesize_appearance(
     node_idx, node_ok = cells(uv)
     at_node = depths_at(zbuf, node_idx)
     hidden = other_part_depth(at_node) < depth - occlusion_tol
-    # self-occlusion: the part's own surface far in front of the node (a forearm seen end-on, behind
-    # its hand). The front of a part lies at most about its half width in front of its rim, so a node
-    # more than 1.5 half widths behind its part's front is hidden.
-    own_front = torch.gather(at_node, 2, node_part.view(1, 1, 1, N).expand(B, C, 1, N)).squeeze(2)
-    self_tol = torch.clamp(1.5 * occluders.half_width.to(depth)[node_part], min=occlusion_tol)
-    hidden = hidden | (own_front < depth - self_tol)
-    visible = inside & node_ok & ~hidden
 
-    # --- occluding contour: normal orthogonal to the viewing ray, on the model's outline -----
+    # --- occluding contour candidates: normal orthogonal to the viewing ray, on the outline -----
     on_rim = cos.abs() < contour_cos
     n2d = n_cam[..., :2]
     n2d = n2d / (n2d * n2d).sum(-1, keepdim=True).sqrt().clamp_min(1e-6)
@@ -249,6 +319,23 @@ def synthesize_appearance(
     self_idx, self_ok = cells(uv + (outline_probe_px + cell_px) * n2d)
     own = torch.gather(zraw.flatten(2), 2, node_part.view(1, 1, N) * zraw.shape[-1] + self_idx)
     own_outside = self_ok & torch.isfinite(own)
+
+    # self-occlusion: the part's own surface far in front of the node (a forearm seen end-on, behind
+    # its hand). The front of a part lies at most about its half width in front of its rim, so a node
+    # more than 1.5 half widths behind its part's front is hidden.
+    own_front = torch.gather(at_node, 2, node_part.view(1, 1, 1, N).expand(B, C, 1, N)).squeeze(2)
+    self_tol = torch.clamp(1.5 * occluders.half_width.to(depth)[node_part], min=occlusion_tol)
+    self_hidden = own_front < depth - self_tol
+    if exact_self_occlusion:
+        # The closed buffer takes a part's front from a window of about three cells, and there the
+        # front of a limb inclined towards the camera lies that far in front of its rim without hiding
+        # it. The rim nodes that the buffer hides and that would lie on the outline are decided
+        # exactly: the ray from the camera against the part's own triangles.
+        ask = self_hidden & on_rim & inside & node_ok & ~hidden & ~own_outside
+        exact = _self_blocked(occluders, cameras, poses, model.node_part, ask, Xc, self_tol)
+        self_hidden = torch.where(ask, exact, self_hidden)
+    hidden = hidden | self_hidden
+    visible = inside & node_ok & ~hidden
     contour = visible & on_rim & ~(other_outside | own_outside)
     # an internal occluding contour: near the exact rim, with another part behind it just outside,
     # and not its own part (already at the nearer probe)

@@ -282,7 +282,8 @@ class Tracker:
         m = self.config.matching
         return synthesize_appearance(
             self.model, self.cameras, q, self.root, occluders=self.occluders,
-            occlusion_tol=m.occlusion_tol_m, roi_margin_px=self.config.evidence.roi_margin_px, reuse=reuse,
+            occlusion_tol=m.occlusion_tol_m, roi_margin_px=self.config.evidence.roi_margin_px,
+            exact_self_occlusion=m.exact_self_occlusion, reuse=reuse,
         )
 
     def select_cameras(self, appearance: Appearance, q: torch.Tensor):
