@@ -23,8 +23,7 @@ time per frame with the share of it spent selecting cameras.
     python scripts/ablation_selection.py --methods all active "active:max_cameras=2" "active:min_observability=0.2"
     python scripts/ablation_selection.py --config damped.toml    # over a config ([filter] search_damping = 1)
 
-A method is ``NAME[:key=value,...]``: the keys are ``[selection]`` settings, except
-``min_observability`` and ``keep_observant`` (keywords of :class:`torchtrack.selection.CameraSelector`).
+A method is ``NAME[:key=value,...]``: the keys are ``[selection]`` settings.
 """
 
 from __future__ import annotations
@@ -34,7 +33,6 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -92,32 +90,22 @@ def _session(case: Case, frames: int, work: Path, seed: int) -> Path:
     return out
 
 
-def _parse_method(spec: str) -> tuple[str, dict, dict]:
-    """``"active:max_cameras=2"`` -> (label, [selection] overrides, CameraSelector keywords)."""
+def _parse_method(spec: str) -> tuple[str, dict]:
+    """``"active:max_cameras=2"`` -> (label, [selection] overrides)."""
     name, _, rest = spec.partition(":")
-    sel, kw = {"method": name}, {}
+    sel = {"method": name}
     for item in filter(None, rest.split(",")):
         key, _, value = item.partition("=")
-        v = json.loads(value)
-        (kw if key in ("min_observability", "keep_observant") else sel)[key] = v
-    return spec, sel, kw
+        sel[key] = json.loads(value)
+    return spec, sel
 
 
-def _track(session: Path, out: Path, sel: dict, selector_kw: dict, base) -> dict:
-    """Track one session with the given selection settings over the config ``base``; run info and
-    tracking seconds."""
-    import torchtrack.tracker as tracker_module
+def _track(session: Path, out: Path, sel: dict, base) -> dict:
+    """Track one session with the given selection settings over the config ``base``; its run info."""
     from torchtrack.pipeline import track_sessions
-    from torchtrack.selection import CameraSelector
 
     cfg = base.replace(selection=sel, output={"progress": False, "tensorboard": False})
-    saved = tracker_module.CameraSelector
-    if selector_kw:  # a selector setting that has no config key yet
-        tracker_module.CameraSelector = functools.partial(CameraSelector, **selector_kw)
-    try:
-        return track_sessions([session], [out], cfg, overwrite=True)[0]
-    finally:
-        tracker_module.CameraSelector = saved
+    return track_sessions([session], [out], cfg, overwrite=True)[0]
 
 
 def _row(case: str, method: str, session: Path, out: Path, info: dict) -> dict:
@@ -208,10 +196,10 @@ def main(argv=None) -> int:
                   f"{frames} frames, seed {seed}", flush=True)  # fmt: skip
             session = _session(case, frames, work, seed)
             for spec in args.methods:
-                label, sel, kw = _parse_method(spec)
+                label, sel = _parse_method(spec)
                 folder = label.replace(":", "_").replace(",", "_")
                 out = work / "results" / session.name / folder
-                info = _track(session, out, sel, kw, base)
+                info = _track(session, out, sel, base)
                 rows.append({"seed": seed, **_row(case.name, label, session, out, info)})
                 r = rows[-1]
                 print(f"  {label:<30} tip {r['tip_mean_mm']:.2f}/{r['tip_max_mm']:.2f} mm, joints "

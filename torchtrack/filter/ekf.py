@@ -557,7 +557,6 @@ def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None, dam
     I = _eye_like(P)
     grouped = group is not None
     if grouped:
-        in_group = used & (group >= 0)
         gidx = group.clamp_min(0)
     if form == "information":
         # Y = P^-1 + G^T W G; with P = L L^T, Y^-1 = L (I + L^T H L)^-1 L^T (no P^-1 formed, I + ... >= I)
@@ -567,14 +566,14 @@ def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None, dam
         b = torch.einsum("bmn,bm->bn", Gw, em)  # G^T W e: (B, N)
         ewe = (w * em * em).sum(-1)
         if grouped:
-            # Woodbury per group: R^-1 = W - W E (E^T W E + I / group_var)^-1 E^T W, with E^T W E diagonal
+            # Woodbury per group: R^-1 = W - W E (E^T W E + I / group_var)^-1 E^T W, with E^T W E diagonal.
+            # Rows in no group go to one more group, dropped: no (B, M, N) temporary beyond G W.
             B, M, N = G.shape
-            n_groups = int(gidx.max()) + 1 if M else 1
-            wg = torch.where(in_group, w, torch.zeros_like(w))
-            Gwg = G * wg.unsqueeze(-1)
-            a = G.new_zeros(B, n_groups, N).scatter_add_(1, gidx.unsqueeze(-1).expand(B, M, N), Gwg)  # G^T W E
-            sw = w.new_zeros(B, n_groups).scatter_add_(1, gidx, wg)  # E^T W E
-            cw = w.new_zeros(B, n_groups).scatter_add_(1, gidx, wg * em)  # E^T W e
+            n_groups = int(gidx.max()) + 1 if M else 0
+            slot = torch.where(group >= 0, gidx, n_groups)
+            a = G.new_zeros(B, n_groups + 1, N).scatter_add_(1, slot.unsqueeze(-1).expand(B, M, N), Gw)[:, :-1]
+            sw = w.new_zeros(B, n_groups + 1).scatter_add_(1, slot, w)[:, :-1]  # E^T W E
+            cw = w.new_zeros(B, n_groups + 1).scatter_add_(1, slot, w * em)[:, :-1]  # E^T W e
             shrink = 1.0 / (sw + 1.0 / group_var)  # 0 where group_var = 0 (1 / 0 = inf)
             H = _sym(H - torch.einsum("bgn,bgm,bg->bnm", a, a, shrink))
             b = b - torch.einsum("bgn,bg->bn", a, cw * shrink)
@@ -596,6 +595,7 @@ def _gain_update(u, P, e, G, r, used, form: str, group=None, group_var=None, dam
         rm = torch.where(used, r, torch.ones_like(r))
         R_full = torch.diag_embed(rm)
         if grouped:
+            in_group = used & (group >= 0)
             same = (gidx.unsqueeze(-1) == gidx.unsqueeze(-2)) & in_group.unsqueeze(-1) & in_group.unsqueeze(-2)
             shared = same.to(R_full.dtype) * (group_var.unsqueeze(-1) if torch.is_tensor(group_var) else group_var)
             R_full = R_full + shared
