@@ -288,6 +288,12 @@ def test_search_damping_steps_then_a_plain_last_update():
     assert bool((diff(seen[1]).abs() < diff(plain.u).abs()).all())
     with pytest.raises(ValueError, match="information"):
         iterated_update(u, P, measure, iterations=2, search_damping=1.0, form="innovation")
+    # with three linearisations only the first is damped: the second step already lands on the plain update
+    seen.clear()
+    res3 = iterated_update(u, P, measure, iterations=3, search_damping=1.0)
+    torch.testing.assert_close(seen[1], step, rtol=1e-8, atol=1e-9)
+    torch.testing.assert_close(seen[2], plain.u, rtol=1e-8, atol=1e-9)
+    torch.testing.assert_close(res3.u, plain.u, rtol=1e-9, atol=1e-9)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -45,7 +45,8 @@ class FilterSettings:
         acc_std: standard deviation of the white generalised acceleration noise, rad/s^2 (m/s^2 for
             prismatic joints); sets Q.
         meas_std_px: standard deviation of one contour-point measurement along the contour normal, pixels.
-        iterations: Gauss-Newton iterations of the iterated EKF update (1 = plain EKF).
+        iterations: Gauss-Newton iterations of the iterated EKF update (1 = plain EKF); the first sees the
+            outlines only, the later ones the internal contours too.
         init_q_std: initial standard deviation of q around the session's [initial] values, rad.
         init_qdot_std: initial standard deviation of q_dot, rad/s.
         gate_chi2: Mahalanobis gate for one measurement (chi-square, 1 degree of freedom).
@@ -59,18 +60,20 @@ class FilterSettings:
             points of one part in one camera (its outline dilated or eroded by the part's radius error,
             the silhouette threshold or blur), pixels. The update marginalises it, so the pose is not
             bent to explain a thicker or thinner outline. 0 treats every point as independent.
-        search_damping: damping of the update's linearisations before the last (which only choose where
+        search_damping: damping of the update's first linearisation (the outlines only: it chooses where
             the model is projected again and the internal contours are searched) along the combinations
             of joints that the outlines observe only by cancellation, such as a forearm's pitch while it
             crosses the torso: there an outline's shape error moves the estimate far and the search then
-            locks on to the wrong edges. 0 (off): on mocap it raised the fingertip means by up to 20 %; on
-            twoarm 1 brought the left fingertip's max from 13 to 5 mm.
+            locks on to the wrong edges. The later linearisations are plain, so a fast motion still gets
+            there. With ``iterations = 3``, 0.3 brought twoarm's left fingertip max from 12 to 5 mm and
+            left mocap as it was; with 2 iterations the same damping delayed the serve (fingertip means
+            10-20 % higher). 0: off.
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
     acc_std: float = field(default=60.0, metadata=_range(0.0, 1e4, lo_open=True))
     meas_std_px: float = field(default=1.0, metadata=_range(0.0, 100.0, lo_open=True))
-    iterations: int = field(default=2, metadata=_range(1, 50))
+    iterations: int = field(default=3, metadata=_range(1, 50))
     init_q_std: float = field(default=0.02, metadata=_range(0.0, 10.0, lo_open=True))
     init_qdot_std: float = field(default=0.5, metadata=_range(0.0, 100.0, lo_open=True))
     gate_chi2: float = field(default=16.0, metadata=_range(0.0, 1e6, lo_open=True))
@@ -78,7 +81,7 @@ class FilterSettings:
     lost_support: float = field(default=0.6, metadata=_range(0.0, 1.0))
     huber: float = field(default=1.5, metadata=_range(0.0, 100.0))
     common_offset_std_px: float = field(default=0.5, metadata=_range(0.0, 100.0))
-    search_damping: float = field(default=0.0, metadata=_range(0.0, 1e3))
+    search_damping: float = field(default=0.3, metadata=_range(0.0, 1e3))
 
 
 @dataclass(frozen=True)
@@ -169,9 +172,11 @@ class SelectionSettings:
     """SelectCameras.
 
     Attributes:
-        method: ``"visible"`` uses the cameras in which a part is visible (coarse node-count visibility);
-            ``"active"`` the paper's ordering: rasterised visibility index, then observability of the
-            predicted motion; ``"all"`` every camera.
+        method: ``"active"`` (default) the paper's ordering: rasterised visibility index (with
+            hysteresis), then observability of the predicted motion; ``"visible"`` the cameras in which
+            a part is visible by the appearance's coarse node-count visibility (cheaper, no memory: on
+            mocap sessions 2 and 5 a forearm lost a camera for a frame and the right arm was lost for
+            good, as with ``"all"``); ``"all"`` every camera.
         min_visibility: a part is visible from a camera when its visibility index is at least this.
         max_cameras: at most this many cameras per part (m in the paper).
         raster_grid: ``"active"``: samples per side of each part's projected bounding box in the
@@ -186,7 +191,7 @@ class SelectionSettings:
             so that a part sliding behind another keeps a view that still constrains it.
     """
 
-    method: str = field(default="visible", metadata=_range(choices=("visible", "active", "all")))
+    method: str = field(default="active", metadata=_range(choices=("active", "visible", "all")))
     min_visibility: float = field(default=0.2, metadata=_range(0.0, 1.0))
     max_cameras: int = field(default=8, metadata=_range(1, 1000))
     raster_grid: int = field(default=32, metadata=_range(4, 1024))

@@ -19,8 +19,8 @@ The pure functions are
   noise, optionally plus an error shared by each group of rows), Joseph-form covariance, masks and
   Mahalanobis gating;
 * :func:`innovation_form_update` -- the textbook ``S = G P G^T + R`` reference;
-* :func:`iterated_update` -- the iterated EKF (projected Gauss-Newton on the MAP objective), its search
-  steps optionally damped by :func:`cancellation_damping`;
+* :func:`iterated_update` -- the iterated EKF (projected Gauss-Newton on the MAP objective), its first
+  step optionally damped by :func:`cancellation_damping`;
 * :func:`apply_joint_limits` -- clamps ``q`` to its limits with a truncated-Gaussian covariance;
 * :func:`riccati_integrate` -- RK4 of the paper's continuous Riccati equation.
 """
@@ -937,11 +937,13 @@ def iterated_update(
             gate and the NIS use the unweighted variances.
         group_var: the variance shared by the rows of a group (see :func:`ekf_update`), a float or
             ``(B,)``; used where ``measure`` returns groups.
-        search_damping: the factor of :func:`cancellation_damping` (a float or ``(B,)``) in every
-            linearisation but the last, whose steps only choose where to linearise next (and, in the
-            tracker, where to search the images again): a combination of states that the measurements
-            observe only by cancellation moves little from the prediction there. The last update is the
-            plain one. 0: Gauss-Newton throughout. Needs ``form="information"``.
+        search_damping: the factor of :func:`cancellation_damping` (a float or ``(B,)``) in the first
+            linearisation when there are more than one: its step only chooses where to linearise next
+            (and, in the tracker, where to search the images for the measurements the first one lacks,
+            the internal contours); a combination of states that the first measurements observe only by
+            cancellation moves little from the prediction there. Every later update is the plain one,
+            so a fast motion still gets there (with ``iterations >= 3``). 0: Gauss-Newton throughout.
+            Needs ``form="information"``.
 
     Returns:
         :class:`UpdateResult` of the last linearisation (``innovation`` is its pseudo-innovation).
@@ -968,7 +970,8 @@ def iterated_update(
         pseudo = residual - (valid_g @ (u_pred - u_i).unsqueeze(-1)).squeeze(-1)
         # the gate and the NIS keep the measurement variances: reweighting only bounds the pull of a row
         r_gain = huber_variance(residual, r_var, huber) if huber is not None else None
-        damp = search_damping if it < iterations - 1 and _any_positive(search_damping) else None
+        first_of_several = it == 0 and iterations > 1
+        damp = search_damping if first_of_several and _any_positive(search_damping) else None
         res = _update(
             u_pred, P_pred, pseudo, G, r_var, mask, gate_chi2, block, form, iterations=it + 1, r_gain=r_gain,
             group=group, group_var=group_var, damping=damp,
