@@ -106,7 +106,10 @@ def test_empty_silhouette_is_predicted_through(small, tmp_path):
     st = _status(out)
     assert st[1]["status"] == "predicted"
     assert all("empty silhouette" in n for n in st[1]["notes"])
-    assert st[2]["status"] == "tracked"
+    # measured again on the next frame; the hanging left arm of this small groove may be reported lost
+    # there (as it is on frame 4 without any gap), but nothing else
+    assert st[2]["status"] in ("tracked", "lost")
+    assert all(n.startswith("l_") and "inside the silhouettes" in n for n in st[2]["notes"])
 
 
 def test_subject_out_of_view_is_predicted(small, tmp_path):
