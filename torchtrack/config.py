@@ -183,8 +183,9 @@ class SelectionSettings:
             visibility raster.
         min_observability: ``"active"`` also drops a visible camera whose observability index is below
             this fraction of the part's best camera's (a degenerate view). Off (0) by default: on the
-            degenerate rig, dropping the camera that looks along the forearm lost the arm (0.2: 138 and
-            214 mm mean tip error on two sessions, against 11.9 and 37.9 mm without the drop)...
+            degenerate rig, dropping the camera that looks along the forearm lost the arm (0.2: 35.4 mm
+            mean tip error over three sessions and 26 lost frames, against 8.7 mm and none without the
+            drop)...
         keep_observant: ... but never one of this many most observant visible cameras.
         release_visibility: ``"active"``: a camera a part selected at the previous frame stays visible
             to it while its visibility index is at least this (at most ``min_visibility``): hysteresis,
