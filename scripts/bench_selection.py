@@ -30,17 +30,18 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_configs
 
 
 def _track(session: Path, out: Path, method: str, frames: int) -> dict:
+    """Per-frame time and its ``select`` share (ms) with ``[selection] method = method``."""
+    from bench_configs import _track as track_config
+
     from torchtrack.config import TrackerConfig
-    from torchtrack.pipeline import track_sessions
 
     cfg = TrackerConfig().replace(selection={"method": method}, output={"progress": False, "tensorboard": False})
-    info = track_sessions([session], [out], cfg, overwrite=True, frames=(0, frames))[0]
-    n = len(info["frames"])
-    return {"frame_ms": 1e3 * info["timings"]["tracking_s"] / n,
-            "select_ms": 1e3 * info["timings"]["per_procedure_s"].get("select", 0.0) / n}  # fmt: skip
+    r = track_config(session, out, cfg, frames)
+    return {"frame_ms": r["frame_ms"], "select_ms": r.get("select", 0.0)}
 
 
 def _selector_alone(session: Path, frames: int, repeat: int) -> dict:
