@@ -107,9 +107,9 @@ def test_empty_silhouette_is_predicted_through(small, tmp_path):
     assert st[1]["status"] == "predicted"
     assert all("empty silhouette" in n for n in st[1]["notes"])
     # measured again on the next frame; the hanging left arm of this small groove may be reported lost
-    # there (as it is on frame 4 without any gap), but nothing else
+    # there (as it is on frame 4 without any gap), and then searched again, but nothing else
     assert st[2]["status"] in ("tracked", "lost")
-    assert all(n.startswith("l_") and "inside the silhouettes" in n for n in st[2]["notes"])
+    assert all(n.startswith("l_") and ("inside the silhouettes" in n or "re-acquired" in n) for n in st[2]["notes"])
 
 
 def test_subject_out_of_view_is_predicted(small, tmp_path):
@@ -150,10 +150,17 @@ def test_a_part_off_the_silhouettes_is_marked_lost(small, tmp_path):
     doc["initial"]["r_shoulder_abd"] = doc["initial"].get("r_shoulder_abd", 0.0) + 1.2  # arm raised sideways
     (s / "session.toml").write_text(tomli_w.dumps(doc))
     out = tmp_path / "out"
-    track_sessions([s], [out], QUIET)
+    track_sessions([s], [out], QUIET.replace(search={"init": "given", "reacquire": False}))
     first = _status(out)[0]
     assert first["status"] == "lost"
     assert any("r_" in n and "inside the silhouettes" in n for n in first["notes"])
+    # by default the start does not fit the first frame: it is searched, and the arm is not lost
+    found = tmp_path / "found"
+    track_sessions([s], [found], QUIET)
+    run = json.loads((found / "run.json").read_text())
+    assert run["start"]["source"] == "search"
+    assert run["start"]["given_support"]["r_upper_arm"] < QUIET.search.fit_support
+    assert run["frames"][0]["status"] == "tracked"
 
 
 def test_innovation_beyond_its_covariance_is_lost(small, tmp_path):

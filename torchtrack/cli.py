@@ -50,6 +50,8 @@ def _cmd_track(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.no_progress:
         config = config.replace(output={"progress": False})
+    if args.init is not None:
+        config = config.replace(search={"init": args.init})
     sessions = [args.session, *args.more]
     if len(sessions) == 1:
         outs = [args.out]
@@ -155,6 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=int, help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)"
     )
     p.add_argument("--export", type=_formats, metavar="FORMATS", help="also export, e.g. trc,mot,c3d,bvh")
+    p.add_argument(
+        "--init", choices=("auto", "search", "given"),
+        help="start pose: search it in the first frame ('search'), take the session's [initial] ('given'), or "
+        "'auto' (the default: [initial] when it fits the first frame, else a search)",
+    )
     p.set_defaults(func=_cmd_track)
 
     p = sub.add_parser("export", help="export a result folder to TRC, MOT, C3D or BVH")

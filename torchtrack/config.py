@@ -1,7 +1,7 @@
 """Tracker settings: small frozen dataclasses, loaded from TOML files in ``configs/``.
 
 A config file has one table per settings group (``[filter]``, ``[evidence]``,
-``[matching]``, ``[selection]``, ``[model]``, ``[output]``). Every key is optional; an
+``[matching]``, ``[selection]``, ``[model]``, ``[output]``, ``[search]``, ``[hypotheses]``). Every key is optional; an
 unknown table or key, a value of the wrong type or outside its range is a
 :class:`~torchtrack.errors.ConfigError` naming the file and the key, raised before any
 work starts. The config actually used is written back into every run folder.
@@ -25,6 +25,8 @@ __all__ = [
     "SelectionSettings",
     "ModelSettings",
     "OutputSettings",
+    "SearchSettings",
+    "HypothesesSettings",
     "TrackerConfig",
     "load_config",
     "config_to_dict",
@@ -228,6 +230,80 @@ class OutputSettings:
 
 
 @dataclass(frozen=True)
+class SearchSettings:
+    """The pose search from the images (:mod:`torchtrack.search`): the initial pose, and the
+    re-acquisition of a lost part.
+
+    Attributes:
+        init: ``"auto"`` searches when ``[initial]`` is absent from the session, and otherwise
+            starts from ``[initial]`` unless it does not fit the first frame; ``"search"`` always
+            searches; ``"given"`` always starts from ``[initial]`` (absent joints at 0).
+        population: candidate poses scored at once in one round of the search.
+        rounds: resampling rounds per stage; each narrows the spread by ``decay``.
+        elite: best candidates kept and resampled from at each round.
+        decay: the spread's factor per round.
+        passes: passes over the limbs: the first searches each limb on its own over the parts
+            found so far, the later ones each limb again among all the others, in a narrower range.
+        max_cells: the scoring grid's longer side, cells (the images are scored at this resolution).
+        fit_support: ``init = "auto"`` keeps ``[initial]`` when at least this fraction of every
+            part's surface samples falls inside the first frame's silhouettes; the re-acquisition
+            of a part is accepted at the same fraction.
+        settle: extra iterated updates of the filter on the start frame after a search, each from
+            the previous one's result.
+        start_q_std: standard deviation of the start state after a search (or a re-acquisition)
+            around the found pose, rad.
+        ambiguity_ratio: another pose is reported as an alternative when its score is within this
+            factor of the best's...
+        ambiguity_rad: ... and its searched joints differ from the best's by more than this, rad.
+        reacquire: search a part again from the images when it is lost, and resume tracking it.
+        retry_frames: a re-acquisition search that failed is tried again this many frames later.
+        min_views: the start frame is the first with an observed silhouette in at least this many
+            cameras; the frames before it are predicted only.
+        seed: seeds the search's random samples (a run is deterministic).
+    """
+
+    init: str = field(default="auto", metadata=_range(choices=("auto", "search", "given")))
+    population: int = field(default=96, metadata=_range(8, 100000))
+    rounds: int = field(default=6, metadata=_range(1, 1000))
+    elite: int = field(default=12, metadata=_range(1, 100000))
+    decay: float = field(default=0.6, metadata=_range(0.0, 1.0, lo_open=True))
+    passes: int = field(default=2, metadata=_range(1, 20))
+    max_cells: int = field(default=112, metadata=_range(16, 4096))
+    fit_support: float = field(default=0.85, metadata=_range(0.0, 1.0))
+    settle: int = field(default=2, metadata=_range(0, 100))
+    start_q_std: float = field(default=0.05, metadata=_range(0.0, 10.0, lo_open=True))
+    ambiguity_ratio: float = field(default=1.1, metadata=_range(1.0, 100.0))
+    ambiguity_rad: float = field(default=0.35, metadata=_range(0.0, 10.0, lo_open=True))
+    reacquire: bool = True
+    retry_frames: int = field(default=1, metadata=_range(1, 10**6))
+    min_views: int = field(default=2, metadata=_range(1, 1000))
+    seed: int = field(default=0, metadata=_range(0, 2**31 - 1))
+
+
+@dataclass(frozen=True)
+class HypothesesSettings:
+    """Several hypotheses per session, tracked as rows of the filter's batch.
+
+    Attributes:
+        count: hypotheses per session (1: a single estimate, no weighting).
+        temperature: the silhouette score difference that divides a hypothesis' weight by e at
+            each frame (weights follow exp(-score / temperature), the score of
+            :class:`~torchtrack.search.SilhouetteScorer`).
+        prune_weight: a hypothesis whose normalised weight falls below this is dropped and its row
+            given to a new one.
+        merge_rad: two hypotheses whose joints all differ by less than this merge (their weights add).
+        spawn_std: standard deviation, rad, of the new hypotheses drawn around the best one's
+            joints of a weakly observed or lost part, where no search alternative is at hand.
+    """
+
+    count: int = field(default=1, metadata=_range(1, 4096))
+    temperature: float = field(default=0.02, metadata=_range(0.0, 1e6, lo_open=True))
+    prune_weight: float = field(default=0.02, metadata=_range(0.0, 1.0))
+    merge_rad: float = field(default=0.03, metadata=_range(0.0, 10.0))
+    spawn_std: float = field(default=0.15, metadata=_range(0.0, 10.0))
+
+
+@dataclass(frozen=True)
 class TrackerConfig:
     """All tracker settings."""
 
@@ -237,6 +313,8 @@ class TrackerConfig:
     selection: SelectionSettings = field(default_factory=SelectionSettings)
     model: ModelSettings = field(default_factory=ModelSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
+    search: SearchSettings = field(default_factory=SearchSettings)
+    hypotheses: HypothesesSettings = field(default_factory=HypothesesSettings)
 
     def replace(self, **groups: dict[str, Any]) -> TrackerConfig:
         """A copy with some keys changed: ``cfg.replace(filter={"iterations": 5})``."""

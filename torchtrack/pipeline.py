@@ -25,7 +25,7 @@ import torch
 from torchtrack.config import TrackerConfig, config_to_dict
 from torchtrack.errors import TorchtrackError
 
-__all__ = ["track_sessions", "package_versions"]
+__all__ = ["track_sessions", "start_poses", "package_versions"]
 
 
 def package_versions() -> dict[str, str]:
@@ -101,16 +101,65 @@ def _frame_source(sessions, cameras):
 
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frames")
     pending: dict[int, object] = {}
+    last: dict[int, object] = {}  # the frame asked for last: the start search and the loop both read it
 
     def source(k: int):
+        if k in last:
+            return last[k]
         fut = pending.pop(k, None)
         images = fut.result() if fut is not None else load(k)
         pending.clear()
         pending[k + 1] = pool.submit(load, k + 1)
+        last.clear()
+        last[k] = images
         return images
 
     source.close = lambda: pool.shutdown(wait=True, cancel_futures=True)  # type: ignore[attr-defined]
     return source
+
+
+def start_poses(tracker, sessions, settings, source, start: int, end: int) -> list[tuple[torch.Tensor, dict]]:
+    """The start pose of every session (image source) of ``tracker``, with its ``run.json`` record.
+
+    ``[search] init`` decides (:func:`~torchtrack.search.find_start`): ``"given"`` takes
+    ``[initial]`` (absent joints at 0); ``"auto"`` takes it when it fits the start frame and
+    searches otherwise, or when the session has no ``[initial]``; ``"search"`` always searches. The
+    search runs on the first frame from ``start`` whose silhouette is seen by at least
+    ``min_views`` cameras; the frames before it are tracked from the found pose, predicted only.
+    """
+    from torchtrack.search import find_start
+
+    model = tracker.model
+    out: list[tuple[torch.Tensor, dict] | None] = [None] * len(sessions)
+    todo = []
+    for i, s in enumerate(sessions):
+        given = model.q_from_dict(s.initial) if s.initial else None
+        if settings.init == "given":
+            q = given if given is not None else torch.zeros(model.n_dof, dtype=model.dtype, device=model.device)
+            out[i] = (q, {"mode": "given", "source": "given", "frame": start})
+        else:
+            todo.append((i, given))
+    k = start
+    while todo and k < end:
+        images = source(k)
+        waiting = []
+        for i, given in todo:
+            sils = tracker.frame_silhouettes(images, i)
+            views = sum(1 for m in sils if m is not None and bool(m.any()))
+            if views < settings.min_views:
+                waiting.append((i, given))
+                continue
+            root = tracker.root if tracker.root.dim() == 2 else tracker.root[tracker.sources.index(i)]
+            q, info = find_start(model, tracker.cameras, root, sils, settings, given)
+            if k > start:
+                info["waited"] = f"frames {start}..{k - 1} have a silhouette in fewer than {settings.min_views} cameras"
+            out[i] = (q, {**info, "frame": k})
+        todo, k = waiting, k + 1
+    for i, given in todo:  # no frame with enough evidence: start from [initial] or the rest pose
+        q = given if given is not None else torch.zeros(model.n_dof, dtype=model.dtype, device=model.device)
+        out[i] = (q, {"mode": settings.init, "source": "given", "frame": start,
+                      "waited": f"no frame has a silhouette in {settings.min_views} cameras or more"})
+    return out  # type: ignore[return-value]
 
 
 def track_sessions(
@@ -197,7 +246,6 @@ def track_sessions(
     model = first.load_model(node_budget=config.model.node_budget, dtype=dtype, device=device)
     cameras = first.cameras.to(device=device, dtype=dtype)
     root = torch.as_tensor(first.root_pose(), dtype=dtype, device=device)
-    q0 = torch.stack([model.q_from_dict(s.initial) for s in sessions]).to(device=device, dtype=dtype)
     backgrounds = [
         [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
     ]
@@ -205,7 +253,17 @@ def track_sessions(
     tracker = Tracker(
         model, cameras, configs, first.fps, root, backgrounds, sources=sources, share_evidence=share_evidence
     )
-    u0, P0 = initial_state(model, q0, configs)
+    source = _frame_source(opened, cameras)
+    try:
+        starts = start_poses(tracker, opened, config.search, source, start, end)
+    except BaseException:
+        source.close()
+        tracker.close()
+        raise
+    q0 = torch.stack([starts[i][0] for i in sources]).to(device=device, dtype=dtype)
+    searched = torch.tensor([starts[i][1]["source"] == "search" for i in sources])
+    q_std = torch.where(searched, config.search.start_q_std, float("nan"))
+    u0, P0 = initial_state(model, q0, configs, q_std=q_std)
     for o in out_dirs:
         o.mkdir(parents=True, exist_ok=True)
         if overwrite and (o / "tb").is_dir():
@@ -217,9 +275,8 @@ def track_sessions(
     totals: dict[str, float] = {}
     t_run = time.perf_counter()
     bar = tqdm(total=end - start, desc="tracking", unit="frame", disable=not config.output.progress)
-    source = _frame_source(opened, cameras)
     try:
-        for rep in tracker.motion_estimation(start, end, u0, P0, source):
+        for rep in tracker.motion_estimation(start, end, u0, P0, source, settle=searched):
             for key, v in rep.timings.items():
                 totals[key] = totals.get(key, 0.0) + v
             if logger is not None:
@@ -234,7 +291,7 @@ def track_sessions(
             ]
             reports.append(
                 {"frame": rep.frame, "q": rep.q.detach().cpu().double(), "status": rep.status, "notes": rep.notes,
-                 "selected": selected}
+                 "selected": selected, "events": rep.events}
             )
             bar.update(1)
     finally:
@@ -262,6 +319,7 @@ def track_sessions(
             if r["frame"] < s.n_frames
         ]
         counts = {k: sum(1 for x in status if x["status"] == k) for k in ("tracked", "predicted", "lost")}
+        events = [e for r in reports if r["frame"] < s.n_frames for e in (r["events"][b] if r["events"] else [])]
         cfg_dict = config_to_dict(configs[b])
         info = {
             "session": str(s.root),
@@ -280,6 +338,8 @@ def track_sessions(
                 "per_procedure_s": totals,
             },
             "frame_counts": counts,
+            "start": starts[sources[b]][1],
+            "losses": events,
             "frames": status,
         }
         try:

@@ -127,6 +127,8 @@ class FrameReport:
         observability: (B, C, P) observability indices of the predicted motion (``"active"`` selection).
         matches: the outline matches of the final iteration (None when no update ran).
         inner_matches: the internal occluding contours of the final iteration (None without).
+        events: per batch element, the losses and re-acquisitions of parts at this frame (dicts with
+            ``frame``, ``part``, ``event`` and the search's ``score`` and ``support``).
         update: the filter's update result (None when no update ran).
         node_part: (N,) part of every node (to group forces by part).
         timings: seconds spent per procedure.
@@ -146,6 +148,7 @@ class FrameReport:
     mean_nis: torch.Tensor | None = None
     observability: torch.Tensor | None = None
     inner_matches: Matches | None = None
+    events: list[list[dict]] = field(default_factory=list)
 
 
 class Tracker:
@@ -505,14 +508,24 @@ class Tracker:
 
     # -- the loop ----------------------------------------------------------------------------------
     def motion_estimation(
-        self, start: int, end: int, u_start: torch.Tensor, P_start: torch.Tensor, frames: FrameSource
+        self, start: int, end: int, u_start: torch.Tensor, P_start: torch.Tensor, frames: FrameSource,
+        *, settle: torch.Tensor | None = None,
     ):
         """MotionEstimation(startT, endT, M, u_start, P_start): yields a :class:`FrameReport` per frame.
 
         The start state is refined by an update on frame ``start`` itself (the paper takes it as
-        known), then every following frame is predicted, matched and updated.
+        known), then every following frame is predicted, matched and updated. A part that is lost
+        is searched again in the frame's images and its tracking resumed (``[search] reacquire``).
+
+        Args:
+            settle: (B,) bool, the elements whose start came from a pose search: their first update
+                is repeated ``[search] settle`` more times, each from the last one's result with the
+                start covariance, since a search is only as precise as its coarse grid.
         """
         state = EKFState(u_start, P_start)
+        if settle is not None and not bool(torch.as_tensor(settle).any()):
+            settle = None
+        memory = _LossMemory()
         for k in range(start, end):
             clock = _Clock()
             with clock("predict"):
@@ -526,15 +539,138 @@ class Tracker:
                 obs, notes = self.observe(images, appearance)
             with clock("match_update"):
                 measure = self.match_and_measure(obs, camera_mask, appearance, predicted.q, images)
-                state, update, status, mean_nis = self.accept(predicted, obs, measure, appearance, notes)
+                state, update, status, mean_nis, support = self.accept(predicted, obs, measure, appearance, notes)
+            if settle is not None and update is not None:
+                with clock("settle"):
+                    state, update, status, mean_nis, support = self.settle(
+                        (state, update, status, mean_nis, support), P_start, settle, camera_mask, images, notes
+                    )
+                settle = None
+            events: list[list[dict]] = [[] for _ in status]
+            if self.config.search.reacquire and "lost" in status:
+                with clock("reacquire"):
+                    state, events = self.reacquire(state, P_start, status, support, images, notes, k, memory)
             D = self.model.n_dof
             yield FrameReport(
                 frame=k, q=state.q.clone(), q_std=state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt(),
                 status=status, notes=notes, camera_mask=camera_mask, part_visibility=visibility,
                 observability=observability, matches=self.last_matches, update=update,
                 node_part=self.model.node_part, timings=clock.seconds, mean_nis=mean_nis,
-                inner_matches=self.last_inner_matches,
+                inner_matches=self.last_inner_matches, events=events,
             )
+
+    def settle(self, first, P_start: torch.Tensor, rows: torch.Tensor, camera_mask, images, notes):
+        """Repeat the start frame's update for the elements ``rows`` (B,) bool, each time from the last
+        result with the start covariance ``P_start``; the other elements keep ``first``, the result of
+        :meth:`accept`, which this returns in the same form."""
+        state, update, status, mean_nis, support = first
+        rows = torch.as_tensor(rows, device=state.u.device)
+        for _ in range(self.config.search.settle):
+            again = EKFState(state.u, P_start)
+            app = self.synthesize_appearance(again.q)
+            obs, new_notes = self.observe(images, app)
+            measure = self.match_and_measure(obs, camera_mask, app, again.q, images)
+            new_state, new_update, new_status, new_nis, new_support = self.accept(again, obs, measure, app, new_notes)
+            if new_update is None:
+                break
+            state = EKFState(torch.where(rows[:, None], new_state.u, state.u),
+                             torch.where(rows[:, None, None], new_state.P, state.P))
+            for b in torch.nonzero(rows.cpu()).flatten().tolist():
+                status[b], notes[b] = new_status[b], new_notes[b]
+                support[b] = new_support[b]
+                if mean_nis is not None and new_nis is not None:
+                    mean_nis[b] = new_nis[b]
+            update = new_update
+        if not bool(rows.all()):  # the next frame's "current" contour at the state each element keeps
+            self.last_appearance = self.synthesize_appearance(state.q)
+        return state, update, status, mean_nis, support
+
+    def frame_silhouettes(self, images, source: int) -> list[torch.Tensor | None]:
+        """The observed silhouettes (H, W) bool of image source ``source`` over the whole frame, per
+        camera (None without a usable image): the pose search looks everywhere, not only around the
+        prediction."""
+        from torchtrack.evidence.silhouette import subtract_background
+
+        out: list[torch.Tensor | None] = []
+        for c in range(len(self.cameras)):
+            img = images[source][c]
+            if isinstance(img, str):
+                out.append(None)
+            elif not self._has_images[source]:  # a precomputed mask
+                out.append(torch.as_tensor(img) > 0.5)
+            else:
+                img = torch.as_tensor(img, dtype=torch.float32)
+                out.append(subtract_background(img, self.backgrounds[source][c], None,
+                                               min_area_px=self.config.evidence.min_area_px)[1])
+        return out
+
+    def reacquire(self, state: EKFState, P_start: torch.Tensor, status: list[str], support: torch.Tensor,
+                  images, notes, k: int, memory: _LossMemory):
+        """Search the lost parts of every lost element again in the frame's images
+        (:func:`~torchtrack.search.reacquire_part`) and resume tracking them.
+
+        A part is lost when its support (:meth:`silhouette_support`) is below ``lost_support``; the
+        search starts from the topmost lost part of each limb and keeps its parent chain. A found
+        part's joints (and those below it) take the found values, zero velocity and the start
+        covariance; an element all of whose lost parts were found is tracked again at this frame.
+        A failed search is tried again ``[search] retry_frames`` later.
+
+        Returns:
+            the new state and, per element, the events of this frame (``lost``, ``reacquired`` or
+            ``search failed``, with the part, the search score and the part's new support).
+        """
+        from torchtrack.search import frame_scorers, limb_dofs, part_tree, reacquire_part
+
+        S = self.config.search
+        D = self.model.n_dof
+        parent, _ = part_tree(self.model)
+        names = self.model.part_names
+        u, P = state.u.clone(), state.P.clone()
+        events: list[list[dict]] = [[] for _ in status]
+        scorers: dict[int, tuple] = {}
+        for b, st in enumerate(status):
+            lost = [p for p in range(len(names)) if bool(support[b, p] < self.lost_support[b])]
+            for p in [x for x in memory.lost_parts(b) if x not in lost]:
+                memory.found(b, p)  # back inside the silhouettes by itself
+            if st != "lost" or not lost:
+                continue
+            remaining = []
+            for p in [x for x in lost if parent[x] not in lost]:
+                if memory.lost(b, p, k):
+                    events[b].append({"frame": k, "part": names[p], "event": "lost",
+                                      "support": round(float(support[b, p]), 4)})
+                if not memory.due(b, p, k):
+                    remaining.append(p)
+                    continue
+                s = self.sources[b]
+                if s not in scorers:
+                    root = self.root if self.root.dim() == 2 else self.root[b]
+                    scorers[s] = frame_scorers(self.model, self.cameras, root, self.frame_silhouettes(images, s), S)
+                scorer, hull = scorers[s]
+                if not bool(scorer.has_view.any()):
+                    remaining.append(p)
+                    continue
+                res = reacquire_part(scorer, S, u[b, D:], p, hull=hull)
+                found = float(scorer.support(res.q[None].to(u))[0, p])
+                event = {"frame": k, "part": names[p], "score": round(res.score, 5), "support": round(found, 4)}
+                if found >= self.lost_support[b]:
+                    dofs = torch.tensor(limb_dofs(self.model, p)[1], dtype=torch.long, device=u.device)
+                    u[b, D + dofs] = res.q.to(u)[dofs]
+                    u[b, dofs] = 0.0  # the velocity of a part found again is unknown
+                    idx = torch.cat([dofs, D + dofs])
+                    P[b, idx, :] = 0.0
+                    P[b, :, idx] = 0.0
+                    P[b, idx, idx] = P_start[b, idx, idx]
+                    event.update(event="reacquired", frames_lost=k - memory.found(b, p))
+                    notes[b].append(f"{names[p]}: re-acquired by search (support {100 * found:.0f}%)")
+                else:
+                    event.update(event="search failed")
+                    memory.failed(b, p, k + S.retry_frames)
+                    remaining.append(p)
+                events[b].append(event)
+            if not remaining and not any("update refused" in n for n in notes[b]):
+                status[b] = "tracked"
+        return EKFState(u, P), events
 
     def accept(self, predicted: EKFState, obs: ContourObservations, measure, appearance: Appearance, notes):
         """StateUpdate where there is evidence, and the verdict on every batch element.
@@ -544,14 +680,16 @@ class Tracker:
         *lost* when a part's model has left the observed silhouettes.
 
         Returns:
-            the new state, the update (None without evidence), the statuses and the mean NIS.
+            the new state, the update (None without evidence), the statuses, the mean NIS and the (B, P)
+            silhouette support of the parts at the new state (:meth:`silhouette_support`).
         """
         B = predicted.u.shape[0]
         self.last_matches = self.last_inner_matches = None
         has_obs = obs.mask.flatten(1).any(1)
         if not bool(has_obs.any()):
             self.last_appearance = appearance
-            return predicted, None, ["predicted"] * B, None
+            no_support = torch.full((B, len(self.model.part_names)), float("nan"), dtype=torch.float64)
+            return predicted, None, ["predicted"] * B, None, no_support
         update = self.state_update(predicted, measure)
         # the NIS of every valid row, gated ones included: the used rows alone never exceed the gate
         valid = update.used | update.gated
@@ -579,7 +717,7 @@ class Tracker:
                     if f == f and f < self.lost_support[b]:  # not NaN and too low
                         status[b] = "lost"
                         notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
-        return state, update, status, mean_nis
+        return state, update, status, mean_nis, support
 
 
 def _lookup(mask: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -591,6 +729,37 @@ def _lookup(mask: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.T
     hit = torch.zeros(len(uv), dtype=torch.bool)
     hit[ok] = mask[px[ok, 1], px[ok, 0]].bool()
     return hit, ok
+
+
+class _LossMemory:
+    """What :meth:`Tracker.reacquire` remembers between frames, per (element, part): the frame a part
+    was lost at, and the frame a failed search is tried again at. The loop holds it and passes it on."""
+
+    def __init__(self) -> None:
+        self._since: dict[tuple[int, int], int] = {}
+        self._retry: dict[tuple[int, int], int] = {}
+
+    def lost(self, b: int, p: int, k: int) -> bool:
+        """Note that part ``p`` of element ``b`` is lost at frame ``k``; True when it was not lost before."""
+        if (b, p) in self._since:
+            return False
+        self._since[(b, p)] = k
+        return True
+
+    def lost_parts(self, b: int) -> list[int]:
+        return [p for (e, p) in self._since if e == b]
+
+    def due(self, b: int, p: int, k: int) -> bool:
+        """Whether a search for the part is due at frame ``k``."""
+        return self._retry.get((b, p), k) <= k
+
+    def failed(self, b: int, p: int, retry_at: int) -> None:
+        self._retry[(b, p)] = retry_at
+
+    def found(self, b: int, p: int) -> int:
+        """Forget the part's loss; returns the frame it was lost at."""
+        self._retry.pop((b, p), None)
+        return self._since.pop((b, p), -1)
 
 
 class _Clock:
@@ -609,7 +778,7 @@ class _Clock:
 
 
 def initial_state(
-    model, q0: torch.Tensor, config: TrackerConfig | Sequence[TrackerConfig]
+    model, q0: torch.Tensor, config: TrackerConfig | Sequence[TrackerConfig], q_std: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """u_start = (0, q0) and a diagonal P_start from the config, or from one config per batch element.
 
@@ -617,6 +786,8 @@ def initial_state(
         model: the body model.
         q0: (B, D) start joint values.
         config: the config of the batch, or B configs (their ``init_q_std`` and ``init_qdot_std``).
+        q_std: (B,) standard deviation of q per element, rad, where it is known better than the
+            config's ``init_q_std`` (a searched start: NaN keeps the config's).
 
     Returns:
         u (B, 2D) and P (B, 2D, 2D).
@@ -629,5 +800,10 @@ def initial_state(
         v = _per_batch(configs, "filter", key, q0, square=True)
         return v if isinstance(v, float) else v.unsqueeze(-1)  # (B, 1) broadcasts over the dofs
 
-    s = EKFState.from_prior(q0, q_var=var("init_q_std"), q_dot_var=var("init_qdot_std"))
+    q_var = var("init_q_std")
+    if q_std is not None:
+        std = torch.as_tensor(q_std, dtype=q0.dtype, device=q0.device)
+        base = torch.as_tensor(q_var, dtype=q0.dtype, device=q0.device).expand(q0.shape[0], 1)
+        q_var = torch.where(torch.isnan(std)[:, None], base, (std**2)[:, None])
+    s = EKFState.from_prior(q0, q_var=q_var, q_dot_var=var("init_qdot_std"))
     return s.u, s.P

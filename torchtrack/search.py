@@ -1,0 +1,830 @@
+"""Pose search from the images alone: the initial pose, and the re-acquisition of a lost part.
+
+The tracker's filter needs a start near the truth: its contour matches reach about
+``max_distance_px`` and its linearisation holds for a few degrees. This module finds such a
+start from nothing but the observed silhouettes, the calibration and the model, the way an
+annealed particle search does (Deutscher et al., cited by the paper): many candidate poses
+are scored at once, in the batch dimension, by how well the model's silhouette agrees with
+the observed one in every camera, and the best are resampled with a shrinking spread.
+
+The search goes down the kinematic tree: the root part's own joints first (none for a torso
+fixed in the world), then every *limb* (a child part of the root part with its whole
+subtree) on its own, the limbs not yet found hidden so that their pixels cost every
+candidate alike. A second pass searches each limb again with all the others drawn, in a
+narrower range around what the first found. Joint limits bound every sample. The
+:class:`~torchtrack.tracker.Tracker` then refines the result with its own iterated update.
+
+Scoring (:class:`SilhouetteScorer`) works on a coarse cell grid (the longer image side in
+``max_cells`` cells). The model's silhouette in a camera is the set of cells hit by dense
+surface samples of its parts (a closed surface's projection covers its silhouette), closed by
+one 3x3 closing. The score of a pose is, averaged over the cameras that see a silhouette,
+
+    (sum of the model's cells outside the silhouette, each weighted by 1 + its distance to the
+     silhouette in cells / 4, + the silhouette's cells the model misses) / silhouette cells,
+
+so 0 is a perfect fit and a part far outside the silhouette is pulled back towards it.
+
+This is the no-gradient scorer of many candidates; the differentiable soft rasteriser of
+:mod:`torchtrack.raster` serves the visibility index, where areas of one pose are needed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = [
+    "SilhouetteScorer", "HullScorer", "Backdrop", "SearchResult", "search_pose", "reacquire_part", "part_tree",
+    "limb_dofs", "frame_scorers", "find_start",
+]
+
+
+def _parent_parts(model) -> list[int]:
+    """Per part, the index of the nearest ancestor part (-1 for a root part)."""
+    link_part = {int(lk): p for p, lk in enumerate(model.part_link.tolist())}
+    parent = model.parent_index.tolist()
+    out = []
+    for lk in model.part_link.tolist():
+        a = parent[lk]
+        while a >= 0 and a not in link_part:
+            a = parent[a]
+        out.append(link_part.get(a, -1))
+    return out
+
+
+def part_tree(model) -> tuple[list[int], list[list[int]]]:
+    """The parts as a tree: per part its parent part (-1 for a root) and its own joints.
+
+    A part's *own* joints move its link but not its parent part's: a shoulder's three joints
+    belong to the upper arm, the elbow to the forearm.
+
+    Returns:
+        parent: (P,) parent part index or -1; own: per part the indices into ``q`` of its own joints.
+    """
+    parent = _parent_parts(model)
+    anc = model.ancestry.cpu()
+    links = model.part_link.tolist()
+    own = []
+    for p, lk in enumerate(links):
+        moves = anc[:, lk].clone()
+        if parent[p] >= 0:
+            moves &= ~anc[:, links[parent[p]]]
+        own.append(torch.nonzero(moves).flatten().tolist())
+    return parent, own
+
+
+def _subtree(parent: list[int], p: int) -> list[int]:
+    out, frontier = [p], [p]
+    while frontier:
+        frontier = [c for c in range(len(parent)) if parent[c] in frontier]
+        out += frontier
+    return out
+
+
+def limb_dofs(model, part: int) -> tuple[list[int], list[int]]:
+    """The parts of ``part``'s subtree and their own joints (the joints that move them but not the
+    parent part)."""
+    parent, own = part_tree(model)
+    parts = _subtree(parent, part)
+    return parts, sorted({j for p in parts for j in own[p]})
+
+
+def _sample_surface(mesh, spacing: float, rng: np.random.Generator, cap: int) -> np.ndarray:
+    """About one point per ``spacing``^2 of the mesh's surface (at most ``cap``), area-weighted."""
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    total = float(areas.sum())
+    n = int(min(cap, max(64, math.ceil(total / spacing**2))))
+    tri = np.asarray(mesh.triangles, dtype=np.float64)
+    face = rng.choice(len(areas), size=n, p=areas / total)
+    a, b = rng.random(n), rng.random(n)
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    t = tri[face]
+    return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+
+
+class SilhouetteScorer:
+    """Scores many poses at once by their silhouettes' agreement with the observed ones.
+
+    Args:
+        model: the :class:`~torchtrack.model.BodyModel`.
+        cameras: the :class:`~torchtrack.camera.Cameras` of the rig.
+        root: (4, 4) pose of the model's root in the world.
+        silhouettes: per camera an observed silhouette (H, W) bool at the camera's image size, or
+            None where the camera has no usable image.
+        max_cells: the longer side of the largest image in grid cells.
+        max_points_per_part: cap on the surface samples of one part.
+        seed: seeds the surface sampling.
+    """
+
+    def __init__(self, model, cameras, root, silhouettes, *, max_cells: int = 112,
+                 max_points_per_part: int = 6000, seed: int = 0, coarse: bool = True,
+                 near_cells: tuple[int, ...] = ()) -> None:
+        self.model = model
+        self.cameras = cameras.to(device=model.device, dtype=model.dtype)
+        self.root = torch.as_tensor(root).to(device=model.device, dtype=model.dtype)
+        sizes = self.cameras.sizes.tolist()
+        self.scale = float(max_cells) / max(max(w, h) for w, h in sizes)
+        self.h = max(math.ceil(h * self.scale) for _, h in sizes)
+        self.w = max(math.ceil(w * self.scale) for w, _ in sizes)
+        C = len(self.cameras)
+        sil = torch.zeros(C, self.h, self.w, dtype=torch.bool)
+        inside = torch.zeros(C, self.h, self.w, dtype=torch.bool)  # cells inside each image
+        self.has_view = torch.zeros(C, dtype=torch.bool)
+        for c, (W, H) in enumerate(sizes):
+            hc, wc = math.ceil(H * self.scale), math.ceil(W * self.scale)
+            inside[c, :hc, :wc] = True
+            s = silhouettes[c] if c < len(silhouettes) else None
+            if s is None:
+                continue
+            s = torch.as_tensor(s).float()
+            if tuple(s.shape) != (H, W):
+                raise ValueError(f"silhouette of camera {c} is {tuple(s.shape)}, the camera's image is {(H, W)}")
+            cell = F.interpolate(s[None, None], size=(hc, wc), mode="area")[0, 0] >= 0.5
+            sil[c, :hc, :wc] = cell
+            self.has_view[c] = bool(cell.any())
+        self.silhouette, self.inside = sil, inside
+        self.area = sil.flatten(1).sum(1).double()
+        from scipy import ndimage
+
+        dist = np.stack([
+            ndimage.distance_transform_edt(~sil[c].numpy()) if bool(self.has_view[c]) else np.zeros((self.h, self.w))
+            for c in range(C)
+        ])
+        outside_cost = torch.as_tensor(1.0 + np.minimum(dist, 40.0) / 4.0, dtype=torch.float32)
+        self._weight = torch.where(sil, 0.0, outside_cost)[self.has_view].flatten(1)  # (views, h*w)
+        #: dilation radii of the model silhouette's partial credit, cells (half as many on the coarse grid)
+        self.near_cells = near_cells
+        # dense surface samples: about two per cell at the nearest part's depth
+        depth = (self.cameras.world_to_camera(self.root[None, :3, 3])[..., 2]).abs().min().item()
+        f = float(self.cameras.K[:, 0, 0].min())
+        spacing = 0.7 * depth / (f * self.scale)
+        rng = np.random.default_rng(seed)
+        self.points = [
+            torch.as_tensor(_sample_surface(model.part_meshes[name], spacing, rng, max_points_per_part),
+                            dtype=model.dtype, device=model.device)
+            for name in model.part_names
+        ]
+        self.part_link = model.part_link.tolist()
+        self.budget = 1
+        #: the same scorer on a grid of half the cells (4x cheaper), for the search's first rounds
+        self.coarse = (
+            SilhouetteScorer(model, cameras, root, silhouettes, max_cells=max(8, max_cells // 2),
+                             max_points_per_part=max_points_per_part, seed=seed, coarse=False,
+                             near_cells=tuple(max(1, r // 2) for r in near_cells))
+            if coarse else self
+        )
+
+    # -- rendering ------------------------------------------------------------------------------
+    def _project(self, q: torch.Tensor, p: int):
+        """(N, C, M) flat cell index of part ``p``'s samples at ``q: (N, D)`` and whether each lands
+        in the grid."""
+        with torch.no_grad():
+            T = self.model.link_poses(q, self.root)[:, self.part_link[p]]  # (N, 4, 4)
+            X = torch.einsum("nij,mj->nmi", T[:, :3, :3], self.points[p]) + T[:, None, :3, 3]
+            uv, valid = self.cameras.project(X, return_valid=True)  # (N, C, M, 2), (N, C, M)
+        cell = (uv * self.scale).floor().to(device="cpu", dtype=torch.int32)
+        x, y = cell[..., 0], cell[..., 1]
+        ok = valid.cpu() & (x >= 0) & (x < self.w) & (y >= 0) & (y < self.h)
+        return y * self.w + x, ok
+
+    def _cells(self, q: torch.Tensor, parts: list[int]) -> torch.Tensor:
+        """(N, C, h, w) bool: cells hit by the samples of ``parts`` posed at ``q: (N, D)``."""
+        N, C = q.shape[0], len(self.cameras)
+        hw = self.h * self.w
+        out = torch.zeros(N * C * hw + 1, dtype=torch.bool)  # the last cell takes the samples off the grid
+        offset = (torch.arange(N * C, dtype=torch.int64) * hw).view(N, C, 1)
+        for p in parts:
+            idx, ok = self._project(q, p)
+            out[torch.where(ok, idx + offset, N * C * hw)] = True
+        return out[:-1].view(N, C, self.h, self.w)
+
+    @staticmethod
+    def _grow(m: torch.Tensor, erode: bool) -> torch.Tensor:
+        """3x3 dilation (or erosion) of boolean images ``m: (..., h, w)``, by shifted ORs (ANDs)."""
+        op = torch.logical_and if erode else torch.logical_or
+        out = m.clone()
+        out[..., 1:, :] = op(out[..., 1:, :], m[..., :-1, :])
+        out[..., :-1, :] = op(out[..., :-1, :], m[..., 1:, :])
+        row = out.clone()
+        out[..., :, 1:] = op(out[..., :, 1:], row[..., :, :-1])
+        out[..., :, :-1] = op(out[..., :, :-1], row[..., :, 1:])
+        return out
+
+    def render(self, q: torch.Tensor, parts: list[int], base: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, C, h, w) bool silhouettes of ``parts`` at ``q: (N, D)``, united with ``base``
+        ((C, h, w), already closed), then closed by one 3x3 closing."""
+        m = self._grow(self._grow(self._cells(q, parts), erode=False), erode=True)  # fills gaps between samples
+        if base is not None:
+            m |= base
+        return m & self.inside
+
+    def score_masks(self, m: torch.Tensor) -> torch.Tensor:
+        """(N,) scores of rendered silhouettes ``m: (N, C, h, w)`` (lower is better, 0 perfect).
+
+        Per camera, ``(|S| + sum over the model's cells of w + credit) / |S|``: ``w`` is the outside
+        cost outside the silhouette ``S`` and 0 inside it; the credit is minus the fraction of ``S``
+        the model explains: a cell of ``S`` covered by the model counts ``1 / (1 + k)``, and as much
+        again for each of the model's ``k`` dilations by :attr:`near_cells` that reaches it. A limb near its silhouette
+        thus already scores better than one far from it (wide basins for the search), while a pose
+        that covers the silhouette exactly still scores best.
+        """
+        views = self.has_view
+        if not bool(views.any()):
+            return torch.zeros(m.shape[0], dtype=torch.float64)
+        N = m.shape[0]
+        m = m[:, views]
+        hw = self.h * self.w
+        sil = self.silhouette[views].reshape(-1, hw).float()
+        share = 1.0 / (1 + len(self.near_cells))
+        total = torch.einsum("nck,ck->nc", m.reshape(N, -1, hw).float(), self._weight - share * sil)
+        grown, done = m, 0
+        for r in self.near_cells:
+            for _ in range(r - done):
+                grown = self._grow(grown, erode=False)
+            done = r
+            total -= share * torch.einsum("nck,ck->nc", grown.reshape(N, -1, hw).float(), sil)
+        area = self.area[views]
+        return ((area + total.double()) / area.clamp_min(1)).mean(1)
+
+    def score(self, q: torch.Tensor, parts: list[int] | None = None, base=None, chunk: int = 256) -> torch.Tensor:
+        """(N,) scores of poses ``q: (N, D)``, drawing ``parts`` (default all) over ``base`` (a
+        :class:`Backdrop`, or a (C, h, w) mask of this scorer's grid)."""
+        parts = list(range(len(self.model.part_names))) if parts is None else parts
+        if isinstance(base, Backdrop):
+            base = base.mask(self)
+        out = [self.score_masks(self.render(q[i:i + chunk], parts, base)) for i in range(0, q.shape[0], chunk)]
+        return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+
+    def support(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, P) fraction of each part's samples that fall inside the observed silhouettes, over the
+        cameras that see one (NaN for a part no such camera images)."""
+        P, C = len(self.model.part_names), len(self.cameras)
+        out = torch.full((q.shape[0], P), float("nan"), dtype=torch.float64)
+        sil = self.silhouette.flatten(1)  # (C, h*w)
+        for p in range(P):
+            idx, ok = self._project(q, p)
+            ok &= self.has_view.view(1, C, 1)
+            cam = torch.arange(C).view(1, C, 1).expand_as(idx)
+            hit = sil[cam, idx.clamp(0, self.h * self.w - 1).long()] & ok
+            n = ok.flatten(1).sum(1)
+            frac = hit.flatten(1).sum(1).double() / n.clamp_min(1).double()
+            out[:, p] = torch.where(n > 0, frac, out[:, p])
+        return out
+
+
+def _volume_samples(mesh, spacing: float, rng: np.random.Generator, cap: int) -> np.ndarray:
+    """Points filling the mesh's volume on a jittered lattice of ``spacing`` (at most ``cap``; the
+    surface samples of a mesh that is not closed)."""
+    lo, hi = mesh.bounds
+    axes = [np.arange(a + 0.5 * spacing, b, spacing) for a, b in zip(lo, hi)]
+    if min(len(a) for a in axes) == 0 or not mesh.is_watertight:
+        return _sample_surface(mesh, spacing, rng, cap)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    grid = grid + rng.uniform(-0.25, 0.25, grid.shape) * spacing
+    inside = grid[mesh.contains(grid)]
+    if len(inside) < 8:
+        return _sample_surface(mesh, spacing, rng, cap)
+    return inside[rng.permutation(len(inside))[:cap]]
+
+
+class HullScorer:
+    """Scores many poses at once against the visual hull of the observed silhouettes.
+
+    The hull is carved on a voxel grid around the model's reach: a voxel is *in* when every camera
+    that images it sees silhouette there and at least two do. A pose's parts are volume samples;
+    its score is ``(|H| + sum over the distinct voxels its samples occupy of w) / |H|`` with
+    ``w = -1`` for a hull voxel (one explained), 0 for one a :class:`Backdrop` already explains and
+    ``1 + distance to the hull / 2 voxels`` (at most 6) outside. In three dimensions a limb cannot
+    hide inside another part's silhouettes, as it can in every single view, and each candidate costs
+    a few hundred look-ups rather than a few thousand projections.
+
+    Args:
+        model, cameras, root, silhouettes: as for :class:`SilhouetteScorer`.
+        voxel: the voxel size, metres.
+        seed: seeds the volume samples.
+    """
+
+    def __init__(self, model, cameras, root, silhouettes, *, voxel: float = 0.02, seed: int = 0) -> None:
+        from scipy import ndimage
+
+        self.model = model
+        self.coarse = self
+        #: population factor: a hull candidate costs a fraction of a silhouette one
+        self.budget = 4
+        self.cameras = cameras.to(device=model.device, dtype=model.dtype)
+        self.root = torch.as_tensor(root).to(device=model.device, dtype=model.dtype)
+        reach = _reach(model)
+        centre = self.root[:3, 3].detach().cpu().double()
+        sils = [None if c >= len(silhouettes) or silhouettes[c] is None else torch.as_tensor(silhouettes[c]).bool()
+                for c in range(len(self.cameras))]
+        cams = self.cameras.to(dtype=torch.float32, device="cpu")
+        # a coarse carving finds the box the subject occupies; the fine one fills only that box
+        step = 4 * voxel
+        n = int(math.ceil(2 * reach / step))
+        lo = centre - reach
+        inside, _ = _carve(cams, sils, lo, step, (n, n, n))
+        idx = torch.nonzero(inside.reshape(n, n, n))
+        if len(idx):
+            lo, hi = lo + (idx.amin(0) - 1) * step, lo + (idx.amax(0) + 2) * step
+        else:
+            hi = lo + 2 * reach
+        self.lo, self.voxel = lo, float(voxel)
+        self.shape = tuple(int(math.ceil(float(hi[i] - lo[i]) / voxel)) for i in range(3))
+        inside, seen = _carve(cams, sils, lo, voxel, self.shape)
+        hull = inside.reshape(self.shape)
+        self.hull = hull.flatten()
+        self.size = float(self.hull.sum())
+        dist = ndimage.distance_transform_edt(~hull.numpy())
+        outside = torch.as_tensor(1.0 + np.minimum(dist, 10.0) / 2.0, dtype=torch.float32).flatten()
+        self._weight = torch.where(self.hull, -1.0, outside)
+        self._weight = torch.cat([self._weight, torch.zeros(1)])  # the last slot: samples off the grid
+        rng = np.random.default_rng(seed)
+        self.points = [
+            torch.as_tensor(_volume_samples(model.part_meshes[n], voxel, rng, 4000), dtype=model.dtype,
+                            device=model.device)
+            for n in model.part_names
+        ]
+        self.part_link = model.part_link.tolist()
+
+    def _voxels(self, q: torch.Tensor, parts: list[int]) -> torch.Tensor:
+        """(N, M) flat voxel index of the samples of ``parts`` at ``q: (N, D)`` (the extra slot off the grid)."""
+        with torch.no_grad():
+            T = self.model.link_poses(q, self.root)
+            X = torch.cat([
+                torch.einsum("nij,mj->nmi", T[:, self.part_link[p], :3, :3], self.points[p])
+                + T[:, None, self.part_link[p], :3, 3]
+                for p in parts
+            ], 1)
+        ijk = ((X.detach().cpu().double() - self.lo) / self.voxel).floor().long()
+        nx, ny, nz = self.shape
+        ok = ((ijk >= 0) & (ijk < torch.tensor(self.shape))).all(-1)
+        flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
+        return torch.where(ok, flat, nx * ny * nz)
+
+    def render(self, q: torch.Tensor, parts: list[int], base=None) -> torch.Tensor:
+        """(N, V + 1) bool occupancy of the voxels by ``parts`` at ``q: (N, D)``."""
+        idx = self._voxels(q, parts)
+        out = torch.zeros(q.shape[0], len(self._weight), dtype=torch.bool)
+        out.scatter_(1, idx, True)
+        return out
+
+    def score(self, q: torch.Tensor, parts: list[int] | None = None, base=None, chunk: int = 512) -> torch.Tensor:
+        """(N,) scores of poses ``q: (N, D)``, drawing ``parts`` (default all) over ``base`` (a
+        :class:`Backdrop`); lower is better, 0 fills the hull exactly."""
+        parts = list(range(len(self.model.part_names))) if parts is None else parts
+        w = self._weight
+        if isinstance(base, Backdrop):
+            base = base.mask(self)
+        if base is not None:
+            w = torch.where(base & torch.cat([self.hull, torch.zeros(1, dtype=torch.bool)]), torch.zeros(()), w)
+        out = []
+        for i in range(0, q.shape[0], chunk):
+            idx = torch.sort(self._voxels(q[i:i + chunk], parts), dim=1).values
+            first = torch.ones_like(idx, dtype=torch.bool)
+            first[:, 1:] = idx[:, 1:] != idx[:, :-1]  # each voxel once
+            out.append((w[idx] * first).sum(1).double())
+        base_explained = 0.0 if base is None else float((base[:-1] & self.hull).sum())
+        total = torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+        return (self.size - base_explained + total) / max(self.size, 1.0)
+
+
+def _carve(cams, sils, lo: torch.Tensor, step: float, shape) -> tuple[torch.Tensor, torch.Tensor]:
+    """Carve the voxel centres ``lo + (i + 1/2) step`` of a grid of ``shape``: (V,) whether no camera
+    sees the voxel outside its silhouette and at least two see it, and (V,) how many see it."""
+    axes = [lo[i] + (torch.arange(shape[i], dtype=torch.float64) + 0.5) * step for i in range(3)]
+    X = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).float()
+    seen = torch.zeros(len(X), dtype=torch.int32)
+    inside = torch.ones(len(X), dtype=torch.bool)
+    for c, sil in enumerate(sils):
+        if sil is None or not bool(sil.any()):
+            continue
+        H, W = sil.shape
+        uv, valid = cams.subset([c]).project(X, return_valid=True)
+        px = uv[0].round().long()
+        ok = valid[0] & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+        hit = torch.zeros(len(X), dtype=torch.bool)
+        hit[ok] = sil[px[ok, 1], px[ok, 0]]
+        seen += ok.int()
+        inside &= hit | ~ok
+    return inside & (seen >= 2), seen
+
+
+def _reach(model) -> float:
+    """An upper bound on how far any part of the model gets from its root: the joint offsets along
+    the longest chain plus the farthest mesh vertex from its link's origin (prismatic travel added)."""
+    parent = model.parent_index.tolist()
+    offset = model._origin_t.detach().cpu().double().norm(dim=-1).tolist()
+    span = 0.0
+    for j in range(model.n_dof):
+        if not bool(model._dof_rev[j]):
+            lo, hi = float(model.lower[j]), float(model.upper[j])
+            span += max(abs(lo), abs(hi)) if math.isfinite(lo) and math.isfinite(hi) else 1.0
+    best = 0.0
+    for p, name in enumerate(model.part_names):
+        lk = int(model.part_link[p])
+        d, a = 0.0, lk
+        while a >= 0:
+            d += offset[a]
+            a = parent[a]
+        v = np.asarray(model.part_meshes[name].vertices)
+        best = max(best, d + float(np.linalg.norm(v, axis=1).max()))
+    return 1.05 * best + span
+
+
+class Backdrop:
+    """The parts held still while others are searched: ``parts`` drawn at ``q`` (D,), rendered once
+    per scorer grid on first use."""
+
+    def __init__(self, q: torch.Tensor, parts: list[int]) -> None:
+        self.q, self.parts = q, list(parts)
+        self._masks: dict[int, torch.Tensor | None] = {}
+
+    def mask(self, scorer: SilhouetteScorer) -> torch.Tensor | None:
+        key = id(scorer)
+        if key not in self._masks:
+            m = scorer.model
+            self._masks[key] = scorer.render(self.q[None].to(device=m.device, dtype=m.dtype), self.parts)[0] \
+                if self.parts else None
+        return self._masks[key]
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """The outcome of a pose search.
+
+    Attributes:
+        q: (D,) the best pose found.
+        score: its score (:class:`SilhouetteScorer`; 0 is a perfect fit).
+        alternatives: (A, D) distinct poses that score within the ambiguity ratio of the best (their
+            searched joints differ from the best's by more than the ambiguity angle), best first.
+        alternative_scores: (A,) their scores.
+        evaluations: how many candidate poses were scored.
+    """
+
+    q: torch.Tensor
+    score: float
+    alternatives: torch.Tensor
+    alternative_scores: torch.Tensor
+    evaluations: int
+
+    @property
+    def ambiguous(self) -> bool:
+        """Whether another, distinct pose fits about as well as the best."""
+        return self.alternatives.shape[0] > 0
+
+
+def _uniform(n: int, lo: torch.Tensor, hi: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """(n, d) scrambled Sobol points in the box [lo, hi]: every region of the joint space gets its
+    share of a small population, which independent uniform draws do not promise."""
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
+    u = torch.quasirandom.SobolEngine(len(lo), scramble=True, seed=seed).draw(n, dtype=torch.float64)
+    return lo + u * (hi - lo)
+
+
+def _bounds(model, dofs: list[int], q_ref: torch.Tensor):
+    lo = model.lower[dofs].detach().cpu().double().clone()
+    hi = model.upper[dofs].detach().cpu().double().clone()
+    ref = q_ref[dofs].detach().cpu().double()
+    span = torch.where(model._dof_rev[dofs].cpu(), torch.full_like(lo, math.pi), torch.full_like(lo, 0.5))
+    lo = torch.where(torch.isfinite(lo), lo, ref - span)
+    hi = torch.where(torch.isfinite(hi), hi, ref + span)
+    return lo, hi
+
+
+def _anneal(scorer, q_ref, dofs, parts, base, settings, gen, *, seeds=None, spread=None):
+    """Annealed search over the joints ``dofs`` of ``q_ref`` (D,), drawing ``parts`` over ``base``.
+
+    Round 0 scores ``seeds`` ((S, D) full poses, their ``dofs`` taken) and fills the population with
+    uniform samples within the joint limits, or, with ``spread``, with Gaussian samples around
+    ``q_ref`` of that fraction of each joint's range. Each later round keeps the ``elite`` best and
+    resamples around them with a spread narrowed by ``decay``.
+
+    Returns:
+        the final population (N, D) as full poses sorted by score, its scores (N,), and the number
+        of poses scored.
+    """
+    lo, hi = _bounds(scorer.model, dofs, q_ref)
+    width = hi - lo
+    N, E = settings.population * scorer.budget, min(settings.elite, settings.population)
+    d = len(dofs)
+    if spread is None:
+        N = 6 * N  # a broad search's first round (on the coarse grid) covers the joint space densely
+        pop = _uniform(N, lo, hi, gen)
+    else:
+        pop = q_ref[dofs].double() + torch.randn(N, d, generator=gen, dtype=torch.float64) * spread * width
+    if seeds is not None and len(seeds):
+        seeds = seeds[:, dofs][:N]
+        pop[: len(seeds)] = seeds
+    pop = torch.maximum(torch.minimum(pop, hi), lo)
+    full = q_ref.double().expand(N, -1).clone()
+    dtype, device = scorer.model.dtype, scorer.model.device
+
+    def evaluate(x, coarse: bool):
+        qq = full[: len(x)].clone()
+        qq[:, dofs] = x
+        return (scorer.coarse if coarse else scorer).score(qq.to(device=device, dtype=dtype), parts, base)
+
+    # the first round and the first half of the others on the coarse grid, the rest on the fine one
+    fine_from = settings.rounds // 2
+    scores = evaluate(pop, fine_from > 0)
+    evals = N
+    N = settings.population * scorer.budget
+    s0 = 0.15 if spread is None else spread
+    for r in range(settings.rounds):
+        if r == fine_from and r > 0:  # rescore the population on the fine grid
+            scores = evaluate(pop, False)
+            evals += len(pop)
+        keep = _niches(pop, scores, width, E, radius=0.1 * settings.decay**r)
+        elite, elite_s = pop[keep], scores[keep]
+        sigma = s0 * (settings.decay**r) * width
+        pick = torch.randint(0, E, (N - E,), generator=gen)
+        children = elite[pick] + torch.randn(N - E, d, generator=gen, dtype=torch.float64) * sigma
+        children = torch.maximum(torch.minimum(children, hi), lo)
+        child_s = evaluate(children, r < fine_from)
+        evals += N - E
+        pop, scores = torch.cat([elite, children]), torch.cat([elite_s, child_s])
+    if fine_from >= settings.rounds:
+        scores, evals = evaluate(pop, False), evals + len(pop)
+    order = torch.argsort(scores)
+    out = full[: len(pop)].clone()
+    out[:, dofs] = pop[order]
+    return out, scores[order], evals
+
+
+def _niches(pop: torch.Tensor, scores: torch.Tensor, width: torch.Tensor, k: int, radius: float) -> torch.Tensor:
+    """Indices of ``k`` elites, best first, that differ pairwise by more than ``radius`` of a joint's
+    range in some joint (filled up with the best of the rest): several basins survive a round, so the
+    search does not collapse into the first that looks good."""
+    order = torch.argsort(scores)
+    x = pop[order] / width.clamp_min(1e-9)
+    chosen = [0]
+    for i in range(1, len(order)):
+        if len(chosen) == k:
+            break
+        if bool(((x[chosen] - x[i]).abs().amax(1) > radius).all()):
+            chosen.append(i)
+    if len(chosen) < k:
+        rest = [i for i in range(len(order)) if i not in set(chosen)]
+        chosen += rest[: k - len(chosen)]
+    return order[torch.tensor(sorted(chosen))]
+
+
+def _alternatives(pop, scores, dofs, ratio: float, angle: float):
+    """Indices of poses of a sorted population distinct from the best (their ``dofs`` differ by more
+    than ``angle``) and from each other, scoring within ``ratio`` of the best."""
+    x = pop[:, dofs]
+    best_s = float(scores[0])
+    keep: list[int] = []
+    for i in range(1, len(pop)):
+        if float(scores[i]) > ratio * best_s + 1e-9:
+            break
+        if float((x[i] - x[0]).abs().max()) <= angle:
+            continue
+        if any(float((x[i] - x[j]).abs().max()) <= angle for j in keep):
+            continue
+        keep.append(i)
+    return keep
+
+
+def _unobserved(scorer, q, dofs, parts, base, step: float = 0.25, tol: float = 0.05) -> list[int]:
+    """The joints of ``dofs`` that barely change the score of ``parts`` drawn at ``q`` (D,) over ``base``:
+    moving one by ``step`` of its range either way changes the score by less than ``tol`` of it."""
+    lo, hi = _bounds(scorer.model, dofs, q)
+    trial = q.expand(2 * len(dofs) + 1, -1).clone()
+    for i, j in enumerate(dofs):
+        delta = step * float(hi[i] - lo[i])
+        trial[1 + 2 * i, j] = min(float(hi[i]), float(q[j]) + delta)
+        trial[2 + 2 * i, j] = max(float(lo[i]), float(q[j]) - delta)
+    s = scorer.score(trial.to(device=scorer.model.device, dtype=scorer.model.dtype), parts, base)
+    change = torch.maximum((s[1::2] - s[0]).abs(), (s[2::2] - s[0]).abs())
+    return [j for i, j in enumerate(dofs) if float(change[i]) < tol * max(float(s[0]), 1e-6)]
+
+
+def _levels(parent: list[int], p: int) -> list[list[int]]:
+    """The subtree of part ``p`` level by level: [[p], its children, their children, ...]."""
+    out, frontier = [], [p]
+    while frontier:
+        out.append(frontier)
+        frontier = [c for c in range(len(parent)) if parent[c] in frontier]
+    return out
+
+
+def _search_limb(scorer, q, p, parent, own, base, settings, gen, *, spread=None):
+    """Search the subtree of part ``p`` over ``base``: one stage per level of the subtree, each over the
+    joints of the parts down to that level (the deeper ones hidden), seeded by the previous stage's best
+    with the new joints drawn anew. Returns the last stage's population, scores, joints and count."""
+    found: list[int] = []
+    dofs: list[int] = []
+    seeds = q[None].clone()
+    evals = 0
+    pop = scores = None
+    E = min(settings.elite, settings.population)
+    for level in _levels(parent, p):
+        found_before = list(found)
+        found += level
+        new = sorted({j for x in level for j in own[x]})
+        if not new:
+            continue
+        if pop is not None:
+            # the previous stage's elites, each with fresh draws of the new joints and of the joints
+            # that stage could not see (a straight upper arm's twist, which only the forearm shows)
+            loose = _unobserved(scorer, pop[0], dofs, found_before, base)
+            evals += 2 * len(dofs)
+            redraw = sorted(set(new) | set(loose))
+            lo, hi = _bounds(scorer.model, redraw, q)
+            reps = max(1, (6 * settings.population * scorer.budget - 1) // E)
+            seeds = pop[:E].repeat_interleave(reps, 0)
+            seeds[:, redraw] = _uniform(len(seeds), lo, hi, gen)
+            seeds = torch.cat([pop[:1], seeds])
+        dofs = sorted(set(dofs) | set(new))
+        pop, scores, n = _anneal(scorer, q, dofs, found, base, settings, gen, seeds=seeds, spread=spread)
+        evals += n
+    return pop, scores, dofs, evals
+
+
+def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None = None, *,
+                hull: HullScorer | None = None, generator: torch.Generator | None = None) -> SearchResult:
+    """Find the whole pose from the silhouettes, down the kinematic tree.
+
+    The broad passes score against ``hull`` where one is given (three views or more see the
+    subject in three dimensions), else against the silhouettes; a last, narrow pass polishes every
+    limb against the silhouettes at the scorer's full grid.
+
+    Args:
+        scorer: the frame's :class:`SilhouetteScorer`.
+        settings: :class:`~torchtrack.config.SearchSettings`.
+        q_start: (D,) a guess, the first candidate of every stage (default: zeros clamped to the
+            joint limits).
+        hull: the frame's :class:`HullScorer`, or None.
+        generator: random numbers (default: seeded from ``settings.seed``).
+
+    Returns:
+        the :class:`SearchResult`.
+    """
+    model = scorer.model
+    gen = generator if generator is not None else torch.Generator().manual_seed(settings.seed)
+    D = model.n_dof
+    q = torch.zeros(D, dtype=torch.float64) if q_start is None else q_start.detach().cpu().double().clone()
+    q = (model.clamp(q.to(model.lower)).detach().cpu().double() * 1e5).round() / 1e5
+    parent, own = part_tree(model)
+    P = len(parent)
+    roots = [p for p in range(P) if parent[p] < 0]
+    limbs = [c for r in roots for c in range(P) if parent[c] == r]
+    limbs.sort(key=lambda p: -sum(len(scorer.points[x]) for x in _subtree(parent, p)))
+    broad = hull if hull is not None else scorer
+    evals = 0
+    root_dofs = sorted({j for r in roots for j in own[r]})
+    if root_dofs:  # a free-floating root: its own joints first, every part drawn at the guess
+        pop, _, n = _anneal(broad, q, root_dofs, list(range(P)), None, settings, gen, seeds=q[None])
+        q, evals = pop[0].clone(), evals + n
+    found: list[int] = list(roots)
+    for p in limbs:  # first pass: each limb alone, over the parts found so far
+        pop, _, dofs, n = _search_limb(broad, q, p, parent, own, Backdrop(q, found), settings, gen)
+        if dofs:
+            q = pop[0].clone()
+        evals += n
+        found += _subtree(parent, p)
+    rivals: dict[int, torch.Tensor] = {}
+    for k in range(settings.passes - 1):  # later passes: each limb again, among all the others
+        for p in limbs:
+            others = [x for x in range(P) if x not in _subtree(parent, p)]
+            pop, s, dofs, n = _search_limb(broad, q, p, parent, own, Backdrop(q, others), settings, gen)
+            evals += n
+            if dofs:
+                q = pop[0].clone()
+                if k == settings.passes - 2:  # the last broad pass's distinct runners-up of this limb
+                    keep = _alternatives(pop, s, dofs, float("inf"), settings.ambiguity_rad)[:2]
+                    rivals[p] = pop[keep][:, dofs]
+    score = None
+    for p in limbs:  # the polish: each limb near the estimate, against the silhouettes
+        others = [x for x in range(P) if x not in _subtree(parent, p)]
+        parts, dofs = limb_dofs(model, p)
+        if not dofs:
+            continue
+        pop, s, n = _anneal(scorer, q, dofs, parts, Backdrop(q, others), settings, gen, seeds=q[None], spread=0.03)
+        evals += n
+        q, score = pop[0].clone(), float(s[0])
+    if score is None:
+        score = float(scorer.score(q[None].to(model.lower))[0])
+    # ambiguity: a runner-up that, with the rest of the pose as found, fits the silhouettes about as well
+    alternatives = []
+    for p, x in rivals.items():
+        dofs = limb_dofs(model, p)[1]
+        for row in x:
+            a = q.clone()
+            a[dofs] = row
+            alternatives.append(a)
+    A = torch.stack(alternatives) if alternatives else torch.zeros(0, D, dtype=torch.float64)
+    S = scorer.score(A.to(model.lower)) if len(A) else torch.zeros(0, dtype=torch.float64)
+    close = S <= settings.ambiguity_ratio * score + 1e-9
+    A, S = A[close], S[close]
+    order = torch.argsort(S)
+    return SearchResult(q, score, A[order], S[order], evals + len(close))
+
+
+def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: int, *,
+                   hull: HullScorer | None = None, generator: torch.Generator | None = None) -> SearchResult:
+    """Search a lost part and the parts below it again, keeping the rest of the pose.
+
+    The search covers the part's own joints and those of its subtree, with every other part drawn
+    at ``q`` (against ``hull`` where one is given, then polished against the silhouettes); when the
+    best still leaves the part mostly outside the silhouettes (``settings.fit_support``), it is
+    repeated from the parent part (a forearm lost because its upper arm is wrong), up to the limb's
+    first part.
+
+    Args:
+        scorer: the frame's :class:`SilhouetteScorer`.
+        settings: :class:`~torchtrack.config.SearchSettings`.
+        q: (D,) the current estimate.
+        part: index into ``model.part_names`` of the lost part.
+        hull: the frame's :class:`HullScorer`, or None.
+        generator: random numbers (default: seeded from ``settings.seed``).
+    """
+    model = scorer.model
+    gen = generator if generator is not None else torch.Generator().manual_seed(settings.seed)
+    parent, own = part_tree(model)
+    broad = hull if hull is not None else scorer
+    # rounded, so that an estimate that differs by float rounding (a batch of another size) searches alike
+    q = (q.detach().cpu().double() * 1e5).round() / 1e5
+    evals, p, score = 0, part, float("nan")
+    while True:
+        parts = _subtree(parent, p)
+        others = [x for x in range(len(parent)) if x not in parts]
+        pop, _, dofs, n = _search_limb(broad, q, p, parent, own, Backdrop(q, others), settings, gen)
+        evals += n
+        if dofs:
+            pop, s, n = _anneal(scorer, pop[0], dofs, parts, Backdrop(q, others), settings, gen,
+                                seeds=pop[:1], spread=0.03)
+            evals += n
+            q, score = pop[0].clone(), float(s[0])
+            sup = float(scorer.support(q[None].to(model.lower))[0, part])
+            if sup != sup or sup >= settings.fit_support:
+                break
+        if parent[p] < 0 or parent[parent[p]] < 0:
+            break  # the limb's first part: its parent is a root, whose state is kept
+        p = parent[p]
+    return SearchResult(q, score, torch.zeros(0, model.n_dof, dtype=torch.float64),
+                        torch.zeros(0, dtype=torch.float64), evals)
+
+
+def frame_scorers(model, cameras, root, silhouettes, settings):
+    """The scorers of one frame: a :class:`SilhouetteScorer` and, where at least three cameras see a
+    silhouette, a :class:`HullScorer` (else None)."""
+    scorer = SilhouetteScorer(model, cameras, root, silhouettes, max_cells=settings.max_cells, seed=settings.seed)
+    views = int(scorer.has_view.sum())
+    hull = HullScorer(model, cameras, root, silhouettes, seed=settings.seed) if views >= 3 else None
+    if hull is not None and hull.size < 8:
+        hull = None
+    return scorer, hull
+
+
+def find_start(model, cameras, root, silhouettes, settings, q_given: torch.Tensor | None = None,
+               *, mode: str | None = None) -> tuple[torch.Tensor, dict]:
+    """The start pose of a session from its first frame with evidence.
+
+    Args:
+        model, cameras, root: the subject model, the rig and the root pose.
+        silhouettes: per camera the frame's observed silhouette (H, W) bool, or None.
+        settings: :class:`~torchtrack.config.SearchSettings`.
+        q_given: (D,) the session's ``[initial]`` pose, or None where the session has none.
+        mode: ``"auto"``, ``"search"`` or ``"given"`` (default: ``settings.init``).
+
+    Returns:
+        q (D,) and a record for ``run.json``: ``source`` (``"given"`` or ``"search"``), the given
+        pose's ``support`` per part, and for a search its ``score``, ``evaluations``, ``seconds``,
+        whether it is ``ambiguous`` and the ``alternatives`` as joint dicts with their scores.
+    """
+    import time
+
+    mode = settings.init if mode is None else mode
+    scorer = None
+    info: dict = {"mode": mode}
+    if q_given is not None:
+        if mode == "given":
+            return q_given, {**info, "source": "given"}
+        scorer, hull = frame_scorers(model, cameras, root, silhouettes, settings)
+        sup = scorer.support(q_given[None].to(device=model.device, dtype=model.dtype))[0]
+        info["given_support"] = {n: (None if v != v else round(float(v), 4)) for n, v in zip(model.part_names, sup)}
+        fits = bool(((sup >= settings.fit_support) | torch.isnan(sup)).all())
+        if mode == "auto" and fits:
+            return q_given, {**info, "source": "given"}
+    elif mode == "given":
+        return model.clamp(torch.zeros(model.n_dof, dtype=model.dtype, device=model.device)), {
+            **info, "source": "given"}
+    t0 = time.perf_counter()
+    if scorer is None:
+        scorer, hull = frame_scorers(model, cameras, root, silhouettes, settings)
+    result = search_pose(scorer, settings, q_given, hull=hull)
+    names = model.joint_names
+    info.update(
+        source="search", score=round(result.score, 5), evaluations=result.evaluations,
+        seconds=round(time.perf_counter() - t0, 3), hull=hull is not None, ambiguous=result.ambiguous,
+        alternatives=[{"score": round(float(s), 5), "q": {n: float(v) for n, v in zip(names, a.tolist())}}
+                      for a, s in zip(result.alternatives, result.alternative_scores)],
+    )
+    return result.q.to(device=model.device, dtype=model.dtype), info
