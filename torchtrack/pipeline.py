@@ -118,6 +118,30 @@ def _frame_source(sessions, cameras):
     return source
 
 
+def _start_row(model, start: tuple[torch.Tensor, dict], k: int) -> torch.Tensor:
+    """The start of hypothesis ``k`` of a session: the start pose for k = 0, then the search's
+    alternatives (distinct poses that fit about as well), then the start pose again."""
+    q, info = start
+    alternatives = info.get("alternatives") or []
+    if 1 <= k <= len(alternatives):
+        return model.q_from_dict(alternatives[k - 1]["q"])
+    return q
+
+
+def _hypotheses_record(q: torch.Tensor, log_w: torch.Tensor, group: torch.Tensor, best: list[int]) -> list[dict]:
+    """Per session: its best row's index among its hypotheses, their weights, and their spread (the
+    largest weighted standard deviation of a joint), for ``run.json``."""
+    out = []
+    for g, b in enumerate(best):
+        rows = torch.nonzero(group == g).flatten()
+        w = log_w[rows].exp()
+        mean = (w[:, None] * q[rows]).sum(0)
+        spread = float(((w[:, None] * (q[rows] - mean) ** 2).sum(0)).sqrt().max())
+        out.append({"best": int(b - rows[0]), "weights": [round(float(x), 4) for x in w],
+                    "spread_rad": round(spread, 5)})
+    return out
+
+
 def start_poses(tracker, sessions, settings, source, start: int, end: int) -> list[tuple[torch.Tensor, dict]]:
     """The start pose of every session (image source) of ``tracker``, with its ``run.json`` record.
 
@@ -250,8 +274,14 @@ def track_sessions(
         [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
     ]
     # equal configs take the tracker's unbatched paths: per-batch settings become tensors only where they differ
+    # K hypotheses of every session: K rows of the batch sharing its image source
+    K = config.hypotheses.count
+    group = torch.arange(len(sessions)).repeat_interleave(K)
+    row_sources = [sources[int(g)] for g in group]
+    row_configs = [configs[int(g)] for g in group]
     tracker = Tracker(
-        model, cameras, configs, first.fps, root, backgrounds, sources=sources, share_evidence=share_evidence
+        model, cameras, row_configs, first.fps, root, backgrounds, sources=row_sources,
+        share_evidence=share_evidence,
     )
     source = _frame_source(opened, cameras)
     try:
@@ -260,10 +290,11 @@ def track_sessions(
         source.close()
         tracker.close()
         raise
-    q0 = torch.stack([starts[i][0] for i in sources]).to(device=device, dtype=dtype)
-    searched = torch.tensor([starts[i][1]["source"] == "search" for i in sources])
+    q0 = torch.stack([_start_row(model, starts[row_sources[r]], r % K) for r in range(len(group))])
+    q0 = q0.to(device=device, dtype=dtype)
+    searched = torch.tensor([starts[i][1]["source"] == "search" for i in row_sources])
     q_std = torch.where(searched, config.search.start_q_std, float("nan"))
-    u0, P0 = initial_state(model, q0, configs, q_std=q_std)
+    u0, P0 = initial_state(model, q0, row_configs, q_std=q_std)
     for o in out_dirs:
         o.mkdir(parents=True, exist_ok=True)
         if overwrite and (o / "tb").is_dir():
@@ -276,22 +307,27 @@ def track_sessions(
     t_run = time.perf_counter()
     bar = tqdm(total=end - start, desc="tracking", unit="frame", disable=not config.output.progress)
     try:
-        for rep in tracker.motion_estimation(start, end, u0, P0, source, settle=searched):
+        hyp = group if K > 1 else None
+        for rep in tracker.motion_estimation(start, end, u0, P0, source, settle=searched, hypotheses=hyp):
             for key, v in rep.timings.items():
                 totals[key] = totals.get(key, 0.0) + v
+            best = rep.best.tolist()  # the row reported for every session
             if logger is not None:
-                logger.log(rep)
+                logger.log(rep, rows=best)
             mask = rep.camera_mask.cpu()
             selected = [
                 {
                     part: [c for j, c in enumerate(cameras.names) if mask[b, j, p]]
                     for p, part in enumerate(model.part_names)
                 }
-                for b in range(len(sessions))
+                for b in best
             ]
+            q_rep = rep.q.detach().cpu().double()
             reports.append(
-                {"frame": rep.frame, "q": rep.q.detach().cpu().double(), "status": rep.status, "notes": rep.notes,
-                 "selected": selected, "events": rep.events}
+                {"frame": rep.frame, "q": q_rep[best], "status": [rep.status[b] for b in best],
+                 "notes": [rep.notes[b] for b in best], "selected": selected,
+                 "events": [rep.events[b] for b in best] if rep.events else [],
+                 "hypotheses": None if K == 1 else _hypotheses_record(q_rep, rep.log_weights, group, best)}
             )
             bar.update(1)
     finally:
@@ -314,7 +350,8 @@ def track_sessions(
         with torch.no_grad():
             poses = model64.link_poses(q, root64)
         status = [
-            {"frame": int(r["frame"]), "status": r["status"][b], "notes": r["notes"][b], "cameras": r["selected"][b]}
+            {"frame": int(r["frame"]), "status": r["status"][b], "notes": r["notes"][b], "cameras": r["selected"][b],
+             **({} if r["hypotheses"] is None else {"hypotheses": r["hypotheses"][b]})}
             for r in reports
             if r["frame"] < s.n_frames
         ]

@@ -31,6 +31,7 @@ This is the no-gradient scorer of many candidates; the differentiable soft raste
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,21 @@ def limb_dofs(model, part: int) -> tuple[list[int], list[int]]:
     parent, own = part_tree(model)
     parts = _subtree(parent, part)
     return parts, sorted({j for p in parts for j in own[p]})
+
+
+_SAMPLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _cached(kind: str, mesh, spacing: float, seed: int, cap: int) -> np.ndarray:
+    """The samples of ``mesh`` of one kind, spacing, seed and cap, drawn once per mesh (a scorer is
+    built every frame a search or a hypothesis' weight needs one)."""
+    table = _SAMPLES.setdefault(mesh, {})
+    key = (kind, round(spacing, 6), seed, cap)
+    if key not in table:
+        rng = np.random.default_rng([seed, 1 if kind == "surface" else 2])
+        fn = _sample_surface if kind == "surface" else _volume_samples
+        table[key] = fn(mesh, spacing, rng, cap)
+    return table[key]
 
 
 def _sample_surface(mesh, spacing: float, rng: np.random.Generator, cap: int) -> np.ndarray:
@@ -163,9 +179,8 @@ class SilhouetteScorer:
         depth = (self.cameras.world_to_camera(self.root[None, :3, 3])[..., 2]).abs().min().item()
         f = float(self.cameras.K[:, 0, 0].min())
         spacing = 0.7 * depth / (f * self.scale)
-        rng = np.random.default_rng(seed)
         self.points = [
-            torch.as_tensor(_sample_surface(model.part_meshes[name], spacing, rng, max_points_per_part),
+            torch.as_tensor(_cached("surface", model.part_meshes[name], spacing, seed, max_points_per_part),
                             dtype=model.dtype, device=model.device)
             for name in model.part_names
         ]
@@ -343,9 +358,8 @@ class HullScorer:
         outside = torch.as_tensor(1.0 + np.minimum(dist, 10.0) / 2.0, dtype=torch.float32).flatten()
         self._weight = torch.where(self.hull, -1.0, outside)
         self._weight = torch.cat([self._weight, torch.zeros(1)])  # the last slot: samples off the grid
-        rng = np.random.default_rng(seed)
         self.points = [
-            torch.as_tensor(_volume_samples(model.part_meshes[n], voxel, rng, 4000), dtype=model.dtype,
+            torch.as_tensor(_cached("volume", model.part_meshes[n], voxel, seed, 4000), dtype=model.dtype,
                             device=model.device)
             for n in model.part_names
         ]

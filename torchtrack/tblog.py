@@ -38,13 +38,21 @@ class RunLogger:
         self.parts = list(part_names)
         self.cams = list(camera_names)
 
-    def log(self, report) -> None:
+    def log(self, report, rows: list[int] | None = None) -> None:
+        """Log one frame: writer i logs batch row ``rows[i]`` (default: row i), and with hypotheses the
+        ``hyp/...`` scalars of its session (its best row's weight, how many hypotheses carry weight)."""
         k = report.frame
         m = report.matches
         mask = report.camera_mask.detach().cpu()
         vis = report.part_visibility.detach().cpu()
         obs = None if report.observability is None else report.observability.detach().cpu()
-        for b, w in enumerate(self.writers):
+        rows = list(range(len(self.writers))) if rows is None else rows
+        for g, (b, w) in enumerate(zip(rows, self.writers)):
+            if report.log_weights is not None:  # the K hypotheses of session g are rows g K .. g K + K - 1
+                K = len(report.log_weights) // len(rows)
+                weights = report.log_weights[g * K:(g + 1) * K].exp()
+                w.add_scalar("hyp/best_weight", float(weights.max()), k)
+                w.add_scalar("hyp/weighted", int((weights > 1e-3).sum()), k)
             if report.update is not None:
                 up = report.update
                 w.add_scalar("filter/innovation_norm", float(up.mahalanobis[b]), k)

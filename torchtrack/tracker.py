@@ -29,6 +29,8 @@ the evidence settings.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
@@ -129,6 +131,8 @@ class FrameReport:
         inner_matches: the internal occluding contours of the final iteration (None without).
         events: per batch element, the losses and re-acquisitions of parts at this frame (dicts with
             ``frame``, ``part``, ``event`` and the search's ``score`` and ``support``).
+        best: (S,) the best row of every session when the elements are hypotheses (else (B,) 0..B-1).
+        log_weights: (B,) the hypotheses' log weights (None without hypotheses).
         update: the filter's update result (None when no update ran).
         node_part: (N,) part of every node (to group forces by part).
         timings: seconds spent per procedure.
@@ -149,6 +153,8 @@ class FrameReport:
     observability: torch.Tensor | None = None
     inner_matches: Matches | None = None
     events: list[list[dict]] = field(default_factory=list)
+    best: torch.Tensor | None = None
+    log_weights: torch.Tensor | None = None
 
 
 class Tracker:
@@ -509,7 +515,7 @@ class Tracker:
     # -- the loop ----------------------------------------------------------------------------------
     def motion_estimation(
         self, start: int, end: int, u_start: torch.Tensor, P_start: torch.Tensor, frames: FrameSource,
-        *, settle: torch.Tensor | None = None,
+        *, settle: torch.Tensor | None = None, hypotheses: torch.Tensor | None = None,
     ):
         """MotionEstimation(startT, endT, M, u_start, P_start): yields a :class:`FrameReport` per frame.
 
@@ -521,8 +527,18 @@ class Tracker:
             settle: (B,) bool, the elements whose start came from a pose search: their first update
                 is repeated ``[search] settle`` more times, each from the last one's result with the
                 start covariance, since a search is only as precise as its coarse grid.
+            hypotheses: (B,) the session (group) of every element when elements are hypotheses of
+                their session (:mod:`torchtrack.hypotheses`): they are weighed, merged, pruned and
+                renewed after every update, and each report names the best row of every group.
         """
         state = EKFState(u_start, P_start)
+        group = None if hypotheses is None else torch.as_tensor(hypotheses, dtype=torch.long).cpu()
+        log_w = None
+        if group is not None:
+            from torchtrack.hypotheses import normalise
+
+            log_w = normalise(torch.zeros(len(group), dtype=torch.float64), group)
+        best = torch.arange(u_start.shape[0]) if group is None else None
         if settle is not None and not bool(torch.as_tensor(settle).any()):
             settle = None
         memory = _LossMemory()
@@ -550,13 +566,17 @@ class Tracker:
             if self.config.search.reacquire and "lost" in status:
                 with clock("reacquire"):
                     state, events = self.reacquire(state, P_start, status, support, images, notes, k, memory)
+            if group is not None:
+                with clock("hypotheses"):
+                    state, log_w, best = self.manage_hypotheses(state, log_w, group, P_start, support, images, k)
             D = self.model.n_dof
             yield FrameReport(
                 frame=k, q=state.q.clone(), q_std=state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt(),
                 status=status, notes=notes, camera_mask=camera_mask, part_visibility=visibility,
                 observability=observability, matches=self.last_matches, update=update,
                 node_part=self.model.node_part, timings=clock.seconds, mean_nis=mean_nis,
-                inner_matches=self.last_inner_matches, events=events,
+                inner_matches=self.last_inner_matches, events=events, best=best,
+                log_weights=None if log_w is None else log_w.clone(),
             )
 
     def settle(self, first, P_start: torch.Tensor, rows: torch.Tensor, camera_mask, images, notes):
@@ -584,6 +604,70 @@ class Tracker:
         if not bool(rows.all()):  # the next frame's "current" contour at the state each element keeps
             self.last_appearance = self.synthesize_appearance(state.q)
         return state, update, status, mean_nis, support
+
+    def manage_hypotheses(self, state: EKFState, log_w: torch.Tensor, group: torch.Tensor, P_start: torch.Tensor,
+                          support: torch.Tensor, images, k: int):
+        """Weigh every hypothesis by its silhouette score, merge and prune, and renew the free rows.
+
+        A free row becomes a new hypothesis when the best row of its group has a weakly observed
+        part (its silhouette support below ``[search] fit_support``): the best row with the joints of
+        that part's limb drawn anew around it (``[hypotheses] spawn_std``, within the joint limits),
+        its covariance widened by as much, at the weight ``prune_weight``; otherwise it shadows the
+        best row at weight 0 (and is merged back into it on the next frame).
+
+        Returns:
+            the new state, the log weights (B,) and the best row of every group (S,).
+        """
+        from torchtrack.hypotheses import best_rows, merge_and_prune, normalise, reweight
+        from torchtrack.search import SilhouetteScorer, limb_dofs, part_tree
+
+        H, S = self.config.hypotheses, self.config.search
+        B, D = state.u.shape[0], self.model.n_dof
+        score = torch.full((B,), float("nan"), dtype=torch.float64)
+        for src in sorted(set(self.sources)):
+            rows = [b for b in range(B) if self.sources[b] == src]
+            root = self.root if self.root.dim() == 2 else self.root[rows[0]]
+            scorer = SilhouetteScorer(self.model, self.cameras, root, self.frame_silhouettes(images, src),
+                                      max_cells=S.max_cells, seed=S.seed, coarse=False)
+            if bool(scorer.has_view.any()):
+                score[rows] = scorer.score(state.q[rows])
+        log_w = reweight(log_w, score, group, H.temperature)
+        keep, log_w = merge_and_prune(state.q.detach().cpu(), log_w, group, merge_rad=H.merge_rad,
+                                      prune_weight=H.prune_weight)
+        best = best_rows(log_w, group)
+        u, P = state.u.clone(), state.P.clone()
+        parent, _ = part_tree(self.model)
+        gen = torch.Generator().manual_seed(S.seed + k)
+        for g in range(len(best)):
+            b = int(best[g])
+            weak = [p for p in range(len(parent)) if bool(support[b, p] < S.fit_support)]
+            dofs = sorted({j for p in weak for j in limb_dofs(self.model, p)[1]})
+            for r in torch.nonzero((group == g) & ~keep).flatten().tolist():
+                u[r], P[r] = state.u[b], state.P[b]
+                self._copy_row_memory(r, b)
+                if not dofs:
+                    continue  # a shadow of the best row, weight 0
+                idx = torch.tensor(dofs, dtype=torch.long)
+                step = torch.randn(len(dofs), generator=gen, dtype=torch.float64) * H.spawn_std
+                q = state.q[b].clone()
+                q[idx] += step.to(q)
+                u[r, D:] = self.model.clamp(q)
+                P[r, D + idx, D + idx] = P[r, D + idx, D + idx] + H.spawn_std**2
+                log_w[r] = math.log(max(H.prune_weight, 1e-300))
+        return EKFState(u, P), normalise(log_w, group), best
+
+    def _copy_row_memory(self, dst: int, src: int) -> None:
+        """Give batch row ``dst`` the memory of row ``src``: the camera choice of the last frame (the
+        selection's hysteresis) and the last appearance (the observability index)."""
+        sel = self.selector
+        if getattr(sel, "_previous", None) is not None:
+            sel._previous[dst] = sel._previous[src]
+        app = self.last_appearance
+        if app is not None:
+            for f in dataclasses.fields(app):
+                v = getattr(app, f.name)
+                if torch.is_tensor(v) and v.dim() > 0 and v.shape[0] == len(self.sources):
+                    v[dst] = v[src]
 
     def frame_silhouettes(self, images, source: int) -> list[torch.Tensor | None]:
         """The observed silhouettes (H, W) bool of image source ``source`` over the whole frame, per

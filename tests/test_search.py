@@ -1,0 +1,197 @@
+"""The pose search: scorers against references, the start found from the images alone, and the
+re-acquisition of a part that left the images."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchtrack.config import TrackerConfig
+from torchtrack.evaluate import evaluate
+from torchtrack.io import open_session, read_joints_csv
+from torchtrack.io.frames import write_png
+from torchtrack.pipeline import track_sessions
+from torchtrack.search import HullScorer, SilhouetteScorer, search_pose
+from torchtrack.synth.generate import synthesize
+
+QUIET = TrackerConfig().replace(output={"progress": False, "tensorboard": False})
+
+
+def _silhouettes(session, k: int) -> list[torch.Tensor]:
+    from torchtrack.evidence import BackgroundModel
+    from torchtrack.evidence.silhouette import subtract_background
+
+    out = []
+    for c in session.cameras.names:
+        bg = BackgroundModel.from_images(torch.from_numpy(session.background(c)).float(), k_sigma=4.0, margin=0.02)
+        out.append(subtract_background(torch.from_numpy(session.frame(c, k)).float(), bg)[1])
+    return out
+
+
+def _truth(session_dir: Path) -> np.ndarray:
+    return read_joints_csv(session_dir / "ground_truth" / "joints.csv").q
+
+
+@pytest.fixture(scope="module")
+def twoarm(tmp_path_factory) -> Path:
+    return synthesize("twoarm", tmp_path_factory.mktemp("search") / "twoarm", frames=4, progress=False)
+
+
+def _remove_initial(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    text = (dst / "session.toml").read_text()
+    a, b = text.index("[initial]"), text.index("[synthetic]")
+    (dst / "session.toml").write_text(text[:a] + text[b:])
+    return dst
+
+
+def test_scorer_silhouette_matches_ray_casting(twoarm):
+    """The scorer's cell silhouette of a pose against rays cast through the cell centres at the mesh."""
+    import trimesh
+
+    s = open_session(twoarm)
+    model = s.load_model(node_budget=200, dtype=torch.float64)
+    root = torch.as_tensor(s.root_pose())
+    q = torch.as_tensor(_truth(twoarm)[0])
+    scorer = SilhouetteScorer(model, s.cameras, root, _silhouettes(s, 0), max_cells=64, coarse=False)
+    mask = scorer.render(q[None], list(range(len(model.part_names))))[0]
+    poses = model.link_poses(q[None], root)[0].numpy()
+    mesh = trimesh.util.concatenate([
+        model.part_meshes[n].copy().apply_transform(poses[int(model.part_link[p])])
+        for p, n in enumerate(model.part_names)
+    ])
+    hits = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+    cams = s.cameras.to(dtype=torch.float64)
+    for c in range(len(cams)):
+        W, H = cams.sizes[c].tolist()
+        hc, wc = math.ceil(H * scorer.scale), math.ceil(W * scorer.scale)
+        # a cell is covered when any of 3 x 3 rays through it hits the mesh (cell i spans [i, i + 1) / scale)
+        v, u, j = torch.meshgrid(torch.arange(hc), torch.arange(wc), torch.arange(9), indexing="ij")
+        du, dv = (j % 3 + 0.5) / 3, (j // 3 + 0.5) / 3
+        uv = torch.stack([(u + du) / scorer.scale, (v + dv) / scorer.scale], -1).reshape(-1, 2)
+        rays = cams.subset([c]).rays(uv[None].double())[0].numpy()
+        origin = np.broadcast_to(cams.centres[c].numpy(), rays.shape)
+        ref = torch.as_tensor(hits.intersects_any(origin, rays)).reshape(hc, wc, 9).any(-1)
+        got = mask[c, :hc, :wc]
+        iou = float((got & ref).sum()) / float((got | ref).sum())
+        assert iou > 0.85, (c, iou)
+    # the truth scores better than a pose with both arms moved
+    off = q.clone()
+    off[2:] += 0.3
+    assert float(scorer.score(q[None])[0]) < float(scorer.score(off[None])[0])
+
+
+def test_hull_contains_the_model(twoarm):
+    """Every volume sample of the posed model lies in (or next to) the visual hull."""
+    s = open_session(twoarm)
+    model = s.load_model(node_budget=200)
+    root = torch.as_tensor(s.root_pose(), dtype=torch.float32)
+    q = torch.as_tensor(_truth(twoarm)[0], dtype=torch.float32)
+    hull = HullScorer(model, s.cameras, root, _silhouettes(s, 0))
+    idx = hull._voxels(q[None], list(range(len(model.part_names))))[0]
+    inside = torch.cat([hull.hull, torch.zeros(1, dtype=torch.bool)])[idx]
+    assert float(inside.float().mean()) > 0.9
+    assert float(hull.score(q[None])[0]) < float(hull.score((q + 0.3)[None])[0])
+
+
+def test_search_from_the_rest_pose_finds_the_arms(twoarm):
+    """From nothing but the images the search lands near the true pose, where the rest pose is far."""
+    s = open_session(twoarm)
+    model = s.load_model(node_budget=400)
+    root = torch.as_tensor(s.root_pose(), dtype=torch.float32)
+    sils = _silhouettes(s, 0)
+    truth = torch.as_tensor(_truth(twoarm)[0], dtype=torch.float32)
+    scorer = SilhouetteScorer(model, s.cameras, root, sils, max_cells=QUIET.search.max_cells)
+    hull = HullScorer(model, s.cameras, root, sils)
+    result = search_pose(scorer, QUIET.search, hull=hull)
+    tips = [model.link_index("r_fingertip"), model.link_index("l_fingertip")]
+
+    def tip_error_mm(q):
+        T = model.link_poses(torch.stack([q.float(), truth]), root)[:, tips, :3, 3]
+        return ((T[0] - T[1]).norm(dim=-1) * 1000).max().item()
+
+    assert tip_error_mm(torch.zeros_like(truth)) > 200  # the guess is far
+    assert tip_error_mm(result.q) < 40, result
+    assert result.score < float(scorer.score(torch.zeros_like(truth)[None])[0])
+
+
+def test_track_without_initial_searches_the_start(twoarm, tmp_path):
+    """No [initial]: the start is searched and settled by the filter, within a few degrees."""
+    s = _remove_initial(twoarm, tmp_path / "s")
+    out = tmp_path / "out"
+    info = track_sessions([s], [out], QUIET)[0]
+    assert info["start"]["source"] == "search" and info["start"]["frame"] == 0
+    assert info["frame_counts"]["lost"] == 0
+    q = read_joints_csv(out / "joints.csv").q
+    names = read_joints_csv(out / "joints.csv").names
+    arms = [i for i, n in enumerate(names) if n.startswith(("r_", "l_"))]
+    err = np.degrees(np.abs(q[:, arms] - _truth(twoarm)[: len(q)][:, arms]))
+    assert err.max() < 6.0, err.max(0)
+    tip = evaluate(s, out).link("r_fingertip")
+    assert tip.max_mm < 10.0, tip
+
+
+def test_given_start_is_kept_when_it_fits(twoarm, tmp_path):
+    out = tmp_path / "out"
+    info = track_sessions([twoarm], [out], QUIET)[0]
+    assert info["start"]["source"] == "given"
+    assert min(v for v in info["start"]["given_support"].values() if v is not None) >= QUIET.search.fit_support
+    given = track_sessions([twoarm], [tmp_path / "given"], QUIET.replace(search={"init": "given"}))[0]
+    np.testing.assert_array_equal(read_joints_csv(out / "joints.csv").q,
+                                  read_joints_csv(tmp_path / "given" / "joints.csv").q)
+    assert given["start"] == {"mode": "given", "source": "given", "frame": 0}
+
+
+def test_empty_first_frame_waits_for_evidence(twoarm, tmp_path):
+    s = _remove_initial(twoarm, tmp_path / "s")
+    for cam in ("front", "side", "top"):  # nobody in the scene at frame 0
+        shutil.copy(s / "background" / f"{cam}.png", s / "frames" / cam / "000000.png")
+    out = tmp_path / "out"
+    info = track_sessions([s], [out], QUIET)[0]
+    assert info["start"]["frame"] == 1 and "waited" in info["start"]
+    assert info["frames"][0]["status"] == "predicted"
+    assert all(f["status"] == "tracked" for f in info["frames"][1:])
+
+
+@pytest.mark.slow
+def test_an_arm_blanked_for_frames_is_found_again(tmp_path):
+    """The right arm's pixels are replaced by the background for four frames while it moves; it is
+    found again within three frames of its return."""
+    src = synthesize("twoarm", tmp_path / "src", frames=16, size=(320, 240), progress=False)
+    s = open_session(src)
+    model = s.load_model(node_budget=1500, dtype=torch.float64)
+    root = torch.as_tensor(s.root_pose())
+    truth = torch.as_tensor(_truth(src))
+    arm = torch.isin(model.node_part, torch.tensor([model.part_names.index(n) for n in ("r_upper_arm", "r_forearm")]))
+    blank = range(5, 9)
+    for k in blank:
+        x, _ = model.nodes(truth[k][None], root)
+        uv = s.cameras.to(dtype=torch.float64).project(x[0, arm])
+        for c, name in enumerate(s.cameras.names):
+            img = s.frame(name, k).copy()
+            bg = s.background(name)
+            H, W = img.shape
+            hit = np.zeros((H, W), dtype=bool)
+            px = uv[c].round().long().numpy()
+            ok = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+            hit[px[ok, 1], px[ok, 0]] = True
+            from scipy import ndimage
+
+            hit = ndimage.binary_dilation(hit, iterations=4)
+            img[hit] = bg[hit]
+            write_png(src / "frames" / name / f"{k:06d}.png", (np.clip(img, 0, 1) * 255).round().astype(np.uint8))
+    out = tmp_path / "out"
+    info = track_sessions([src], [out], QUIET)[0]
+    back = max(blank) + 1
+    events = [e for e in info["losses"] if e["part"].startswith("r_")]
+    assert any(e["event"] == "reacquired" and back <= e["frame"] <= back + 3 for e in events), events
+    ev = evaluate(src, out, frames=np.arange(back + 3, 16))
+    assert ev.link("r_fingertip").max_mm < 20.0, ev.link("r_fingertip")
+    statuses = [f["status"] for f in info["frames"] if f["frame"] >= back + 3]
+    assert "lost" not in statuses, json.dumps(info["frames"], indent=1)
