@@ -350,6 +350,7 @@ class HullScorer:
             hi = lo + 2 * reach
         self.lo, self.voxel = lo, float(voxel)
         self.shape = tuple(int(math.ceil(float(hi[i] - lo[i]) / voxel)) for i in range(3))
+        self._lo32, self._shape32 = lo.float(), torch.tensor(self.shape, dtype=torch.int32)
         inside, seen = _carve(cams, sils, lo, voxel, self.shape)
         hull = inside.reshape(self.shape)
         self.hull = hull.flatten()
@@ -374,15 +375,15 @@ class HullScorer:
                 + T[:, None, self.part_link[p], :3, 3]
                 for p in parts
             ], 1)
-        ijk = ((X.detach().cpu().double() - self.lo) / self.voxel).floor().long()
+        ijk = ((X.detach().float().cpu() - self._lo32) * (1.0 / self.voxel)).floor().to(torch.int32)
         nx, ny, nz = self.shape
-        ok = ((ijk >= 0) & (ijk < torch.tensor(self.shape))).all(-1)
+        ok = ((ijk >= 0) & (ijk < self._shape32)).all(-1)
         flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
         return torch.where(ok, flat, nx * ny * nz)
 
     def render(self, q: torch.Tensor, parts: list[int], base=None) -> torch.Tensor:
         """(N, V + 1) bool occupancy of the voxels by ``parts`` at ``q: (N, D)``."""
-        idx = self._voxels(q, parts)
+        idx = self._voxels(q, parts).long()
         out = torch.zeros(q.shape[0], len(self._weight), dtype=torch.bool)
         out.scatter_(1, idx, True)
         return out
@@ -401,7 +402,7 @@ class HullScorer:
             idx = torch.sort(self._voxels(q[i:i + chunk], parts), dim=1).values
             first = torch.ones_like(idx, dtype=torch.bool)
             first[:, 1:] = idx[:, 1:] != idx[:, :-1]  # each voxel once
-            out.append((w[idx] * first).sum(1).double())
+            out.append((w[idx.long()] * first).sum(1).double())
         base_explained = 0.0 if base is None else float((base[:-1] & self.hull).sum())
         total = torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
         return (self.size - base_explained + total) / max(self.size, 1.0)
@@ -574,7 +575,7 @@ def _niches(pop: torch.Tensor, scores: torch.Tensor, width: torch.Tensor, k: int
     """Indices of ``k`` elites, best first, that differ pairwise by more than ``radius`` of a joint's
     range in some joint (filled up with the best of the rest): several basins survive a round, so the
     search does not collapse into the first that looks good."""
-    order = torch.argsort(scores)
+    order = torch.argsort(scores)[: 8 * k]  # the elites come from the best few
     x = pop[order] / width.clamp_min(1e-9)
     chosen = [0]
     for i in range(1, len(order)):
