@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
                 per_frame = info["timings"]["tracking_s"] / n
                 wall[name].append(per_frame)
                 cpu[name].append((time.process_time() - c0) / n)
-            c0, w0 = time.process_time(), time.perf_counter()
+            c0 = time.process_time()
             info = track_sessions([bare], [tmp / f"search-{r}"], base, frames=(0, 1))[0]
             wall["search"].append(info["start"]["seconds"])
             cpu["search"].append(time.process_time() - c0)
