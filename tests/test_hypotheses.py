@@ -78,10 +78,11 @@ def test_equal_hypotheses_track_as_one(session, tmp_path):
     """K rows of equal state (nothing to spawn) give the single row's result: to rounding in float64
     (a batch of K rows and one of a single row round their linear algebra differently in float32,
     and a discrete matching decision can amplify that)."""
+    given = QUIET.replace(search={"init": "given"})  # no search, so no alternatives to start the rows
     one = tmp_path / "one"
-    track_sessions([session], [one], QUIET, dtype=torch.float64)
+    track_sessions([session], [one], given, dtype=torch.float64)
     many = tmp_path / "many"
-    cfg = QUIET.replace(hypotheses={"count": 3, "spawn_std": 0.0})
+    cfg = given.replace(hypotheses={"count": 3, "spawn_std": 0.0})
     info = track_sessions([session], [many], cfg, dtype=torch.float64)[0]
     np.testing.assert_allclose(read_joints_csv(one / "joints.csv").q, read_joints_csv(many / "joints.csv").q,
                                atol=1e-7, rtol=0)

@@ -30,7 +30,6 @@ the evidence settings.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
@@ -42,6 +41,7 @@ from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appeara
 from torchtrack.config import TrackerConfig, config_to_dict
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
 from torchtrack.matching import ContourObservations, Matches, contour_measurements, match_points
+from torchtrack.recovery import LossMemory, manage_hypotheses, reacquire
 from torchtrack.selection import CameraSelector
 
 __all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state", "PER_BATCH_SETTINGS", "shared_config"]
@@ -541,7 +541,7 @@ class Tracker:
         best = torch.arange(u_start.shape[0]) if group is None else None
         if settle is not None and not bool(torch.as_tensor(settle).any()):
             settle = None
-        memory = _LossMemory()
+        memory = LossMemory()
         for k in range(start, end):
             clock = _Clock()
             with clock("predict"):
@@ -565,10 +565,10 @@ class Tracker:
             events: list[list[dict]] = [[] for _ in status]
             if self.config.search.reacquire and "lost" in status:
                 with clock("reacquire"):
-                    state, events = self.reacquire(state, P_start, status, support, images, notes, k, memory)
+                    state, events = reacquire(self, state, P_start, status, support, images, notes, k, memory)
             if group is not None:
                 with clock("hypotheses"):
-                    state, log_w, best = self.manage_hypotheses(state, log_w, group, P_start, support, images, k)
+                    state, log_w, best = manage_hypotheses(self, state, log_w, group, P_start, support, images, k)
             D = self.model.n_dof
             yield FrameReport(
                 frame=k, q=state.q.clone(), q_std=state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt(),
@@ -605,57 +605,6 @@ class Tracker:
             self.last_appearance = self.synthesize_appearance(state.q)
         return state, update, status, mean_nis, support
 
-    def manage_hypotheses(self, state: EKFState, log_w: torch.Tensor, group: torch.Tensor, P_start: torch.Tensor,
-                          support: torch.Tensor, images, k: int):
-        """Weigh every hypothesis by its silhouette score, merge and prune, and renew the free rows.
-
-        A free row becomes a new hypothesis when the best row of its group has a weakly observed
-        part (its silhouette support below ``[search] fit_support``): the best row with the joints of
-        that part's limb drawn anew around it (``[hypotheses] spawn_std``, within the joint limits),
-        its covariance widened by as much, at the weight ``prune_weight``; otherwise it shadows the
-        best row at weight 0 (and is merged back into it on the next frame).
-
-        Returns:
-            the new state, the log weights (B,) and the best row of every group (S,).
-        """
-        from torchtrack.hypotheses import best_rows, merge_and_prune, normalise, reweight
-        from torchtrack.search import SilhouetteScorer, limb_dofs, part_tree
-
-        H, S = self.config.hypotheses, self.config.search
-        B, D = state.u.shape[0], self.model.n_dof
-        score = torch.full((B,), float("nan"), dtype=torch.float64)
-        for src in sorted(set(self.sources)):
-            rows = [b for b in range(B) if self.sources[b] == src]
-            root = self.root if self.root.dim() == 2 else self.root[rows[0]]
-            scorer = SilhouetteScorer(self.model, self.cameras, root, self.frame_silhouettes(images, src),
-                                      max_cells=S.max_cells, seed=S.seed, coarse=False)
-            if bool(scorer.has_view.any()):
-                score[rows] = scorer.score(state.q[rows])
-        log_w = reweight(log_w, score, group, H.temperature)
-        keep, log_w = merge_and_prune(state.q.detach().cpu(), log_w, group, merge_rad=H.merge_rad,
-                                      prune_weight=H.prune_weight)
-        best = best_rows(log_w, group)
-        u, P = state.u.clone(), state.P.clone()
-        parent, _ = part_tree(self.model)
-        gen = torch.Generator().manual_seed(S.seed + k)
-        for g in range(len(best)):
-            b = int(best[g])
-            weak = [p for p in range(len(parent)) if bool(support[b, p] < S.fit_support)]
-            dofs = sorted({j for p in weak for j in limb_dofs(self.model, p)[1]})
-            for r in torch.nonzero((group == g) & ~keep).flatten().tolist():
-                u[r], P[r] = state.u[b], state.P[b]
-                self._copy_row_memory(r, b)
-                if not dofs:
-                    continue  # a shadow of the best row, weight 0
-                idx = torch.tensor(dofs, dtype=torch.long)
-                step = torch.randn(len(dofs), generator=gen, dtype=torch.float64) * H.spawn_std
-                q = state.q[b].clone()
-                q[idx] += step.to(q)
-                u[r, D:] = self.model.clamp(q)
-                P[r, D + idx, D + idx] = P[r, D + idx, D + idx] + H.spawn_std**2
-                log_w[r] = math.log(max(H.prune_weight, 1e-300))
-        return EKFState(u, P), normalise(log_w, group), best
-
     def _copy_row_memory(self, dst: int, src: int) -> None:
         """Give batch row ``dst`` the memory of row ``src``: the camera choice of the last frame (the
         selection's hysteresis) and the last appearance (the observability index)."""
@@ -687,74 +636,6 @@ class Tracker:
                 out.append(subtract_background(img, self.backgrounds[source][c], None,
                                                min_area_px=self.config.evidence.min_area_px)[1])
         return out
-
-    def reacquire(self, state: EKFState, P_start: torch.Tensor, status: list[str], support: torch.Tensor,
-                  images, notes, k: int, memory: _LossMemory):
-        """Search the lost parts of every lost element again in the frame's images
-        (:func:`~torchtrack.search.reacquire_part`) and resume tracking them.
-
-        A part is lost when its support (:meth:`silhouette_support`) is below ``lost_support``; the
-        search starts from the topmost lost part of each limb and keeps its parent chain. A found
-        part's joints (and those below it) take the found values, zero velocity and the start
-        covariance; an element all of whose lost parts were found is tracked again at this frame.
-        A failed search is tried again ``[search] retry_frames`` later.
-
-        Returns:
-            the new state and, per element, the events of this frame (``lost``, ``reacquired`` or
-            ``search failed``, with the part, the search score and the part's new support).
-        """
-        from torchtrack.search import frame_scorers, limb_dofs, part_tree, reacquire_part
-
-        S = self.config.search
-        D = self.model.n_dof
-        parent, _ = part_tree(self.model)
-        names = self.model.part_names
-        u, P = state.u.clone(), state.P.clone()
-        events: list[list[dict]] = [[] for _ in status]
-        scorers: dict[int, tuple] = {}
-        for b, st in enumerate(status):
-            lost = [p for p in range(len(names)) if bool(support[b, p] < self.lost_support[b])]
-            for p in [x for x in memory.lost_parts(b) if x not in lost]:
-                memory.found(b, p)  # back inside the silhouettes by itself
-            if st != "lost" or not lost:
-                continue
-            remaining = []
-            for p in [x for x in lost if parent[x] not in lost]:
-                if memory.lost(b, p, k):
-                    events[b].append({"frame": k, "part": names[p], "event": "lost",
-                                      "support": round(float(support[b, p]), 4)})
-                if not memory.due(b, p, k):
-                    remaining.append(p)
-                    continue
-                s = self.sources[b]
-                if s not in scorers:
-                    root = self.root if self.root.dim() == 2 else self.root[b]
-                    scorers[s] = frame_scorers(self.model, self.cameras, root, self.frame_silhouettes(images, s), S)
-                scorer, hull = scorers[s]
-                if not bool(scorer.has_view.any()):
-                    remaining.append(p)
-                    continue
-                res = reacquire_part(scorer, S, u[b, D:], p, hull=hull)
-                found = float(scorer.support(res.q[None].to(u))[0, p])
-                event = {"frame": k, "part": names[p], "score": round(res.score, 5), "support": round(found, 4)}
-                if found >= self.lost_support[b]:
-                    dofs = torch.tensor(limb_dofs(self.model, p)[1], dtype=torch.long, device=u.device)
-                    u[b, D + dofs] = res.q.to(u)[dofs]
-                    u[b, dofs] = 0.0  # the velocity of a part found again is unknown
-                    idx = torch.cat([dofs, D + dofs])
-                    P[b, idx, :] = 0.0
-                    P[b, :, idx] = 0.0
-                    P[b, idx, idx] = P_start[b, idx, idx]
-                    event.update(event="reacquired", frames_lost=k - memory.found(b, p))
-                    notes[b].append(f"{names[p]}: re-acquired by search (support {100 * found:.0f}%)")
-                else:
-                    event.update(event="search failed")
-                    memory.failed(b, p, k + S.retry_frames)
-                    remaining.append(p)
-                events[b].append(event)
-            if not remaining and not any("update refused" in n for n in notes[b]):
-                status[b] = "tracked"
-        return EKFState(u, P), events
 
     def accept(self, predicted: EKFState, obs: ContourObservations, measure, appearance: Appearance, notes):
         """StateUpdate where there is evidence, and the verdict on every batch element.
@@ -813,37 +694,6 @@ def _lookup(mask: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.T
     hit = torch.zeros(len(uv), dtype=torch.bool)
     hit[ok] = mask[px[ok, 1], px[ok, 0]].bool()
     return hit, ok
-
-
-class _LossMemory:
-    """What :meth:`Tracker.reacquire` remembers between frames, per (element, part): the frame a part
-    was lost at, and the frame a failed search is tried again at. The loop holds it and passes it on."""
-
-    def __init__(self) -> None:
-        self._since: dict[tuple[int, int], int] = {}
-        self._retry: dict[tuple[int, int], int] = {}
-
-    def lost(self, b: int, p: int, k: int) -> bool:
-        """Note that part ``p`` of element ``b`` is lost at frame ``k``; True when it was not lost before."""
-        if (b, p) in self._since:
-            return False
-        self._since[(b, p)] = k
-        return True
-
-    def lost_parts(self, b: int) -> list[int]:
-        return [p for (e, p) in self._since if e == b]
-
-    def due(self, b: int, p: int, k: int) -> bool:
-        """Whether a search for the part is due at frame ``k``."""
-        return self._retry.get((b, p), k) <= k
-
-    def failed(self, b: int, p: int, retry_at: int) -> None:
-        self._retry[(b, p)] = retry_at
-
-    def found(self, b: int, p: int) -> int:
-        """Forget the part's loss; returns the frame it was lost at."""
-        self._retry.pop((b, p), None)
-        return self._since.pop((b, p), -1)
 
 
 class _Clock:

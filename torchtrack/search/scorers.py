@@ -1,0 +1,396 @@
+"""Scorers of many candidate poses at once, for the pose search (:mod:`torchtrack.search`).
+
+:class:`SilhouetteScorer` compares the model's silhouette with the observed one in every camera,
+on a coarse cell grid; :class:`HullScorer` compares the model's volume with the visual hull of the
+observed silhouettes. Both take a batch of poses ``(N, D)`` and return ``(N,)`` scores, lower
+better; a :class:`Backdrop` holds the parts that stay still while others are searched. These are
+no-gradient scorers of many candidates; the differentiable soft rasteriser of
+:mod:`torchtrack.raster` serves the visibility index, where areas of one pose are needed.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+__all__ = ["SilhouetteScorer", "HullScorer", "Backdrop"]
+
+
+_SAMPLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _cached(kind: str, mesh, spacing: float, seed: int, cap: int) -> np.ndarray:
+    """The samples of ``mesh`` of one kind, spacing, seed and cap, drawn once per mesh (a scorer is
+    built every frame a search or a hypothesis' weight needs one)."""
+    table = _SAMPLES.setdefault(mesh, {})
+    key = (kind, round(spacing, 6), seed, cap)
+    if key not in table:
+        rng = np.random.default_rng([seed, 1 if kind == "surface" else 2])
+        fn = _sample_surface if kind == "surface" else _volume_samples
+        table[key] = fn(mesh, spacing, rng, cap)
+    return table[key]
+
+
+def _sample_surface(mesh, spacing: float, rng: np.random.Generator, cap: int) -> np.ndarray:
+    """About one point per ``spacing``^2 of the mesh's surface (at most ``cap``), area-weighted."""
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    total = float(areas.sum())
+    n = int(min(cap, max(64, math.ceil(total / spacing**2))))
+    tri = np.asarray(mesh.triangles, dtype=np.float64)
+    face = rng.choice(len(areas), size=n, p=areas / total)
+    a, b = rng.random(n), rng.random(n)
+    flip = a + b > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    t = tri[face]
+    return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+
+
+class SilhouetteScorer:
+    """Scores many poses at once by their silhouettes' agreement with the observed ones.
+
+    Args:
+        model: the :class:`~torchtrack.model.BodyModel`.
+        cameras: the :class:`~torchtrack.camera.Cameras` of the rig.
+        root: (4, 4) pose of the model's root in the world.
+        silhouettes: per camera an observed silhouette (H, W) bool at the camera's image size, or
+            None where the camera has no usable image.
+        max_cells: the longer side of the largest image in grid cells.
+        max_points_per_part: cap on the surface samples of one part.
+        seed: seeds the surface sampling.
+    """
+
+    def __init__(self, model, cameras, root, silhouettes, *, max_cells: int = 112,
+                 max_points_per_part: int = 6000, seed: int = 0, coarse: bool = True,
+                 near_cells: tuple[int, ...] = ()) -> None:
+        self.model = model
+        self.cameras = cameras.to(device=model.device, dtype=model.dtype)
+        self.root = torch.as_tensor(root).to(device=model.device, dtype=model.dtype)
+        sizes = self.cameras.sizes.tolist()
+        self.scale = float(max_cells) / max(max(w, h) for w, h in sizes)
+        self.h = max(math.ceil(h * self.scale) for _, h in sizes)
+        self.w = max(math.ceil(w * self.scale) for w, _ in sizes)
+        C = len(self.cameras)
+        sil = torch.zeros(C, self.h, self.w, dtype=torch.bool)
+        inside = torch.zeros(C, self.h, self.w, dtype=torch.bool)  # cells inside each image
+        self.has_view = torch.zeros(C, dtype=torch.bool)
+        for c, (W, H) in enumerate(sizes):
+            hc, wc = math.ceil(H * self.scale), math.ceil(W * self.scale)
+            inside[c, :hc, :wc] = True
+            s = silhouettes[c] if c < len(silhouettes) else None
+            if s is None:
+                continue
+            s = torch.as_tensor(s).float()
+            if tuple(s.shape) != (H, W):
+                raise ValueError(f"silhouette of camera {c} is {tuple(s.shape)}, the camera's image is {(H, W)}")
+            cell = F.interpolate(s[None, None], size=(hc, wc), mode="area")[0, 0] >= 0.5
+            sil[c, :hc, :wc] = cell
+            self.has_view[c] = bool(cell.any())
+        self.silhouette, self.inside = sil, inside
+        self.area = sil.flatten(1).sum(1).double()
+        from scipy import ndimage
+
+        dist = np.stack([
+            ndimage.distance_transform_edt(~sil[c].numpy()) if bool(self.has_view[c]) else np.zeros((self.h, self.w))
+            for c in range(C)
+        ])
+        outside_cost = torch.as_tensor(1.0 + np.minimum(dist, 40.0) / 4.0, dtype=torch.float32)
+        self._weight = torch.where(sil, 0.0, outside_cost)[self.has_view].flatten(1)  # (views, h*w)
+        #: dilation radii of the model silhouette's partial credit, cells (half as many on the coarse grid)
+        self.near_cells = near_cells
+        # dense surface samples: about two per cell at the nearest part's depth
+        depth = (self.cameras.world_to_camera(self.root[None, :3, 3])[..., 2]).abs().min().item()
+        f = float(self.cameras.K[:, 0, 0].min())
+        spacing = 0.7 * depth / (f * self.scale)
+        self.points = [
+            torch.as_tensor(_cached("surface", model.part_meshes[name], spacing, seed, max_points_per_part),
+                            dtype=model.dtype, device=model.device)
+            for name in model.part_names
+        ]
+        self.part_link = model.part_link.tolist()
+        self.budget = 1
+        #: the same scorer on a grid of half the cells (4x cheaper), for the search's first rounds
+        self.coarse = (
+            SilhouetteScorer(model, cameras, root, silhouettes, max_cells=max(8, max_cells // 2),
+                             max_points_per_part=max_points_per_part, seed=seed, coarse=False,
+                             near_cells=tuple(max(1, r // 2) for r in near_cells))
+            if coarse else self
+        )
+
+    # -- rendering ------------------------------------------------------------------------------
+    def _project(self, q: torch.Tensor, p: int):
+        """(N, C, M) flat cell index of part ``p``'s samples at ``q: (N, D)`` and whether each lands
+        in the grid."""
+        with torch.no_grad():
+            T = self.model.link_poses(q, self.root)[:, self.part_link[p]]  # (N, 4, 4)
+            X = torch.einsum("nij,mj->nmi", T[:, :3, :3], self.points[p]) + T[:, None, :3, 3]
+            uv, valid = self.cameras.project(X, return_valid=True)  # (N, C, M, 2), (N, C, M)
+        cell = (uv * self.scale).floor().to(device="cpu", dtype=torch.int32)
+        x, y = cell[..., 0], cell[..., 1]
+        ok = valid.cpu() & (x >= 0) & (x < self.w) & (y >= 0) & (y < self.h)
+        return y * self.w + x, ok
+
+    def _cells(self, q: torch.Tensor, parts: list[int]) -> torch.Tensor:
+        """(N, C, h, w) bool: cells hit by the samples of ``parts`` posed at ``q: (N, D)``."""
+        N, C = q.shape[0], len(self.cameras)
+        hw = self.h * self.w
+        out = torch.zeros(N * C * hw + 1, dtype=torch.bool)  # the last cell takes the samples off the grid
+        offset = (torch.arange(N * C, dtype=torch.int64) * hw).view(N, C, 1)
+        for p in parts:
+            idx, ok = self._project(q, p)
+            out[torch.where(ok, idx + offset, N * C * hw)] = True
+        return out[:-1].view(N, C, self.h, self.w)
+
+    @staticmethod
+    def _grow(m: torch.Tensor, erode: bool) -> torch.Tensor:
+        """3x3 dilation (or erosion) of boolean images ``m: (..., h, w)``, by shifted ORs (ANDs)."""
+        op = torch.logical_and if erode else torch.logical_or
+        out = m.clone()
+        out[..., 1:, :] = op(out[..., 1:, :], m[..., :-1, :])
+        out[..., :-1, :] = op(out[..., :-1, :], m[..., 1:, :])
+        row = out.clone()
+        out[..., :, 1:] = op(out[..., :, 1:], row[..., :, :-1])
+        out[..., :, :-1] = op(out[..., :, :-1], row[..., :, 1:])
+        return out
+
+    def render(self, q: torch.Tensor, parts: list[int], base: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, C, h, w) bool silhouettes of ``parts`` at ``q: (N, D)``, united with ``base``
+        ((C, h, w), already closed), then closed by one 3x3 closing."""
+        m = self._grow(self._grow(self._cells(q, parts), erode=False), erode=True)  # fills gaps between samples
+        if base is not None:
+            m |= base
+        return m & self.inside
+
+    def score_masks(self, m: torch.Tensor) -> torch.Tensor:
+        """(N,) scores of rendered silhouettes ``m: (N, C, h, w)`` (lower is better, 0 perfect).
+
+        Per camera, ``(|S| + sum over the model's cells of w + credit) / |S|``: ``w`` is the outside
+        cost outside the silhouette ``S`` and 0 inside it; the credit is minus the fraction of ``S``
+        the model explains: a cell of ``S`` covered by the model counts ``1 / (1 + k)``, and as much
+        again for each of the model's ``k`` dilations by :attr:`near_cells` that reaches it. A limb near its silhouette
+        thus already scores better than one far from it (wide basins for the search), while a pose
+        that covers the silhouette exactly still scores best.
+        """
+        views = self.has_view
+        if not bool(views.any()):
+            return torch.zeros(m.shape[0], dtype=torch.float64)
+        N = m.shape[0]
+        m = m[:, views]
+        hw = self.h * self.w
+        sil = self.silhouette[views].reshape(-1, hw).float()
+        share = 1.0 / (1 + len(self.near_cells))
+        total = torch.einsum("nck,ck->nc", m.reshape(N, -1, hw).float(), self._weight - share * sil)
+        grown, done = m, 0
+        for r in self.near_cells:
+            for _ in range(r - done):
+                grown = self._grow(grown, erode=False)
+            done = r
+            total -= share * torch.einsum("nck,ck->nc", grown.reshape(N, -1, hw).float(), sil)
+        area = self.area[views]
+        return ((area + total.double()) / area.clamp_min(1)).mean(1)
+
+    def score(self, q: torch.Tensor, parts: list[int] | None = None, base=None, chunk: int = 256) -> torch.Tensor:
+        """(N,) scores of poses ``q: (N, D)``, drawing ``parts`` (default all) over ``base`` (a
+        :class:`Backdrop`, or a (C, h, w) mask of this scorer's grid)."""
+        parts = list(range(len(self.model.part_names))) if parts is None else parts
+        if isinstance(base, Backdrop):
+            base = base.mask(self)
+        out = [self.score_masks(self.render(q[i:i + chunk], parts, base)) for i in range(0, q.shape[0], chunk)]
+        return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+
+    def support(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, P) fraction of each part's samples that fall inside the observed silhouettes, over the
+        cameras that see one (NaN for a part no such camera images)."""
+        P, C = len(self.model.part_names), len(self.cameras)
+        out = torch.full((q.shape[0], P), float("nan"), dtype=torch.float64)
+        sil = self.silhouette.flatten(1)  # (C, h*w)
+        for p in range(P):
+            idx, ok = self._project(q, p)
+            ok &= self.has_view.view(1, C, 1)
+            cam = torch.arange(C).view(1, C, 1).expand_as(idx)
+            hit = sil[cam, idx.clamp(0, self.h * self.w - 1).long()] & ok
+            n = ok.flatten(1).sum(1)
+            frac = hit.flatten(1).sum(1).double() / n.clamp_min(1).double()
+            out[:, p] = torch.where(n > 0, frac, out[:, p])
+        return out
+
+
+def _volume_samples(mesh, spacing: float, rng: np.random.Generator, cap: int) -> np.ndarray:
+    """Points filling the mesh's volume on a jittered lattice of ``spacing`` (at most ``cap``; the
+    surface samples of a mesh that is not closed)."""
+    lo, hi = mesh.bounds
+    axes = [np.arange(a + 0.5 * spacing, b, spacing) for a, b in zip(lo, hi)]
+    if min(len(a) for a in axes) == 0 or not mesh.is_watertight:
+        return _sample_surface(mesh, spacing, rng, cap)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    grid = grid + rng.uniform(-0.25, 0.25, grid.shape) * spacing
+    inside = grid[mesh.contains(grid)]
+    if len(inside) < 8:
+        return _sample_surface(mesh, spacing, rng, cap)
+    return inside[rng.permutation(len(inside))[:cap]]
+
+
+class HullScorer:
+    """Scores many poses at once against the visual hull of the observed silhouettes.
+
+    The hull is carved on a voxel grid around the model's reach: a voxel is *in* when every camera
+    that images it sees silhouette there and at least two do. A pose's parts are volume samples;
+    its score is ``(|H| + sum over the distinct voxels its samples occupy of w) / |H|`` with
+    ``w = -1`` for a hull voxel (one explained), 0 for one a :class:`Backdrop` already explains and
+    ``1 + distance to the hull / 2 voxels`` (at most 6) outside. In three dimensions a limb cannot
+    hide inside another part's silhouettes, as it can in every single view, and each candidate costs
+    a few hundred look-ups rather than a few thousand projections.
+
+    Args:
+        model, cameras, root, silhouettes: as for :class:`SilhouetteScorer`.
+        voxel: the voxel size, metres.
+        seed: seeds the volume samples.
+    """
+
+    def __init__(self, model, cameras, root, silhouettes, *, voxel: float = 0.02, seed: int = 0) -> None:
+        from scipy import ndimage
+
+        self.model = model
+        self.coarse = self
+        #: population factor: a hull candidate costs a fraction of a silhouette one
+        self.budget = 4
+        self.cameras = cameras.to(device=model.device, dtype=model.dtype)
+        self.root = torch.as_tensor(root).to(device=model.device, dtype=model.dtype)
+        reach = _reach(model)
+        centre = self.root[:3, 3].detach().cpu().double()
+        sils = [None if c >= len(silhouettes) or silhouettes[c] is None else torch.as_tensor(silhouettes[c]).bool()
+                for c in range(len(self.cameras))]
+        cams = self.cameras.to(dtype=torch.float32, device="cpu")
+        # a coarse carving finds the box the subject occupies; the fine one fills only that box
+        step = 4 * voxel
+        n = int(math.ceil(2 * reach / step))
+        lo = centre - reach
+        inside, _ = _carve(cams, sils, lo, step, (n, n, n))
+        idx = torch.nonzero(inside.reshape(n, n, n))
+        if len(idx):
+            lo, hi = lo + (idx.amin(0) - 1) * step, lo + (idx.amax(0) + 2) * step
+        else:
+            hi = lo + 2 * reach
+        self.lo, self.voxel = lo, float(voxel)
+        self.shape = tuple(int(math.ceil(float(hi[i] - lo[i]) / voxel)) for i in range(3))
+        self._lo32, self._shape32 = lo.float(), torch.tensor(self.shape, dtype=torch.int32)
+        inside, seen = _carve(cams, sils, lo, voxel, self.shape)
+        hull = inside.reshape(self.shape)
+        self.hull = hull.flatten()
+        self.size = float(self.hull.sum())
+        dist = ndimage.distance_transform_edt(~hull.numpy())
+        outside = torch.as_tensor(1.0 + np.minimum(dist, 10.0) / 2.0, dtype=torch.float32).flatten()
+        self._weight = torch.where(self.hull, -1.0, outside)
+        self._weight = torch.cat([self._weight, torch.zeros(1)])  # the last slot: samples off the grid
+        self.points = [
+            torch.as_tensor(_cached("volume", model.part_meshes[n], voxel, seed, 4000), dtype=model.dtype,
+                            device=model.device)
+            for n in model.part_names
+        ]
+        self.part_link = model.part_link.tolist()
+
+    def _voxels(self, q: torch.Tensor, parts: list[int]) -> torch.Tensor:
+        """(N, M) flat voxel index of the samples of ``parts`` at ``q: (N, D)`` (the extra slot off the grid)."""
+        with torch.no_grad():
+            T = self.model.link_poses(q, self.root)
+            X = torch.cat([
+                torch.einsum("nij,mj->nmi", T[:, self.part_link[p], :3, :3], self.points[p])
+                + T[:, None, self.part_link[p], :3, 3]
+                for p in parts
+            ], 1)
+        ijk = ((X.detach().float().cpu() - self._lo32) * (1.0 / self.voxel)).floor().to(torch.int32)
+        nx, ny, nz = self.shape
+        ok = ((ijk >= 0) & (ijk < self._shape32)).all(-1)
+        flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
+        return torch.where(ok, flat, nx * ny * nz)
+
+    def render(self, q: torch.Tensor, parts: list[int], base=None) -> torch.Tensor:
+        """(N, V + 1) bool occupancy of the voxels by ``parts`` at ``q: (N, D)``."""
+        idx = self._voxels(q, parts).long()
+        out = torch.zeros(q.shape[0], len(self._weight), dtype=torch.bool)
+        out.scatter_(1, idx, True)
+        return out
+
+    def score(self, q: torch.Tensor, parts: list[int] | None = None, base=None, chunk: int = 512) -> torch.Tensor:
+        """(N,) scores of poses ``q: (N, D)``, drawing ``parts`` (default all) over ``base`` (a
+        :class:`Backdrop`); lower is better, 0 fills the hull exactly."""
+        parts = list(range(len(self.model.part_names))) if parts is None else parts
+        w = self._weight
+        if isinstance(base, Backdrop):
+            base = base.mask(self)
+        if base is not None:
+            w = torch.where(base & torch.cat([self.hull, torch.zeros(1, dtype=torch.bool)]), torch.zeros(()), w)
+        out = []
+        for i in range(0, q.shape[0], chunk):
+            idx = torch.sort(self._voxels(q[i:i + chunk], parts), dim=1).values
+            first = torch.ones_like(idx, dtype=torch.bool)
+            first[:, 1:] = idx[:, 1:] != idx[:, :-1]  # each voxel once
+            out.append((w[idx.long()] * first).sum(1).double())
+        base_explained = 0.0 if base is None else float((base[:-1] & self.hull).sum())
+        total = torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+        return (self.size - base_explained + total) / max(self.size, 1.0)
+
+
+def _carve(cams, sils, lo: torch.Tensor, step: float, shape) -> tuple[torch.Tensor, torch.Tensor]:
+    """Carve the voxel centres ``lo + (i + 1/2) step`` of a grid of ``shape``: (V,) whether no camera
+    sees the voxel outside its silhouette and at least two see it, and (V,) how many see it."""
+    axes = [lo[i] + (torch.arange(shape[i], dtype=torch.float64) + 0.5) * step for i in range(3)]
+    X = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).float()
+    seen = torch.zeros(len(X), dtype=torch.int32)
+    inside = torch.ones(len(X), dtype=torch.bool)
+    for c, sil in enumerate(sils):
+        if sil is None or not bool(sil.any()):
+            continue
+        H, W = sil.shape
+        uv, valid = cams.subset([c]).project(X, return_valid=True)
+        px = uv[0].round().long()
+        ok = valid[0] & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+        hit = torch.zeros(len(X), dtype=torch.bool)
+        hit[ok] = sil[px[ok, 1], px[ok, 0]]
+        seen += ok.int()
+        inside &= hit | ~ok
+    return inside & (seen >= 2), seen
+
+
+def _reach(model) -> float:
+    """An upper bound on how far any part of the model gets from its root: the joint offsets along
+    the longest chain plus the farthest mesh vertex from its link's origin (prismatic travel added)."""
+    parent = model.parent_index.tolist()
+    offset = model._origin_t.detach().cpu().double().norm(dim=-1).tolist()
+    span = 0.0
+    for j in range(model.n_dof):
+        if not bool(model._dof_rev[j]):
+            lo, hi = float(model.lower[j]), float(model.upper[j])
+            span += max(abs(lo), abs(hi)) if math.isfinite(lo) and math.isfinite(hi) else 1.0
+    best = 0.0
+    for p, name in enumerate(model.part_names):
+        lk = int(model.part_link[p])
+        d, a = 0.0, lk
+        while a >= 0:
+            d += offset[a]
+            a = parent[a]
+        v = np.asarray(model.part_meshes[name].vertices)
+        best = max(best, d + float(np.linalg.norm(v, axis=1).max()))
+    return 1.05 * best + span
+
+
+class Backdrop:
+    """The parts held still while others are searched: ``parts`` drawn at ``q`` (D,), rendered once
+    per scorer grid on first use."""
+
+    def __init__(self, q: torch.Tensor, parts: list[int]) -> None:
+        self.q, self.parts = q, list(parts)
+        self._masks: dict[int, torch.Tensor | None] = {}
+
+    def mask(self, scorer: SilhouetteScorer) -> torch.Tensor | None:
+        key = id(scorer)
+        if key not in self._masks:
+            m = scorer.model
+            self._masks[key] = scorer.render(self.q[None].to(device=m.device, dtype=m.dtype), self.parts)[0] \
+                if self.parts else None
+        return self._masks[key]
+
+
