@@ -54,13 +54,13 @@ def _model_key(session) -> str:
     return h.hexdigest()
 
 
-def _check_compatible(sessions) -> None:
+def _check_compatible(sessions, same_model: bool = True) -> None:
     first = sessions[0]
-    key = _model_key(first)
+    key = _model_key(first) if same_model else None
     for s in sessions[1:]:
         if s.fps != first.fps:
             raise TorchtrackError(s.root, f"frame rate {s.fps} differs from {first.root}'s {first.fps}")
-        if _model_key(s) != key:
+        if same_model and _model_key(s) != key:
             raise TorchtrackError(s.root, f"subject model differs from {first.root}'s: track them separately")
         a, b = s.cameras, first.cameras
         same = (
@@ -124,6 +124,7 @@ def track_sessions(
     frames: tuple[int, int] | None = None,
     config_source: str | None = None,
     share_evidence: bool = True,
+    model: str | Path | None = None,
 ) -> list[dict]:
     """Track sessions (as one batch) and write one result folder each.
 
@@ -142,6 +143,8 @@ def track_sessions(
         share_evidence: elements of one session share its image evidence, extracted in the union of their
             regions of interest (False: each its own, as if tracked alone; see
             :class:`~torchtrack.tracker.Tracker`).
+        model: a URDF to track with instead of the sessions' own models (e.g. one written by
+            ``torchtrack acquire``); run.json records the model used.
 
     Returns:
         The run information written to each run.json.
@@ -182,7 +185,7 @@ def track_sessions(
         unique.setdefault(Path(p).resolve(), len(unique))
     sources = [unique[Path(p).resolve()] for p in session_dirs]
     opened = [open_session(p, allow_outside_meshes=allow) for p in unique]
-    _check_compatible(opened)
+    _check_compatible(opened, same_model=model is None)
     sessions = [opened[i] for i in sources]  # per batch element
     first = sessions[0]
     n_frames = max(s.n_frames for s in sessions)
@@ -194,9 +197,24 @@ def track_sessions(
             raise TorchtrackError(s.root, f"frame range starts at {start}, past the session's {s.n_frames} frames")
 
     t_setup = time.perf_counter()
-    model = first.load_model(node_budget=config.model.node_budget, dtype=dtype, device=device)
+    if model is None:
+        model_path = first.urdf_path
+        model = first.load_model(node_budget=config.model.node_budget, dtype=dtype, device=device)
+    else:
+        from torchtrack.model import BodyModel
+
+        model_path = Path(model).resolve()
+        model = BodyModel.from_urdf(
+            model_path, allow_outside=allow, node_budget=config.model.node_budget, dtype=dtype, device=device
+        )
     cameras = first.cameras.to(device=device, dtype=dtype)
     root = torch.as_tensor(first.root_pose(), dtype=dtype, device=device)
+    for s in sessions:  # a model handed over from elsewhere must have the session's [initial] joints
+        unknown = [k for k in s.initial if k not in model.joint_names]
+        if unknown:
+            raise TorchtrackError(
+                s.root / "session.toml", f"[initial] names joint {unknown[0]!r}, which the model {model_path} lacks"
+            )
     q0 = torch.stack([model.q_from_dict(s.initial) for s in sessions]).to(device=device, dtype=dtype)
     backgrounds = [
         [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
@@ -267,6 +285,7 @@ def track_sessions(
             "session": str(s.root),
             "config": cfg_dict,
             "config_source": config_source,
+            "model": str(model_path),
             "versions": package_versions(),
             "device": str(torch.device(device)),
             "dtype": str(dtype).replace("torch.", ""),

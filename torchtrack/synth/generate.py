@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -77,6 +78,7 @@ def synthesize(
     seed: int = 0,
     shape_error_mm: float = 3.0,
     shape_error_rigid: bool = False,
+    template_error: float = 0.0,
     rig: str | os.PathLike = "orthogonal3",
     overwrite: bool = False,
     progress: bool = True,
@@ -94,6 +96,9 @@ def synthesize(
         shape_error_mm: RMS deviation of the rendered subject's true shape from the session model.
         shape_error_rigid: keep each part's rigid misfit in the shape error (by default it is removed:
             see :func:`~torchtrack.synth.render.deform_mesh`).
+        template_error: the session's model file is a generic template whose segment lengths and
+            girths are this many percent off the rendered subject (see
+            :func:`torchtrack.acquire.shape.template_offset`); 0 hands over the subject's own model.
         rig: a rig name (see :mod:`torchtrack.synth.rigs`) or a calibration.toml.
         overwrite: replace an existing session at ``out``.
         progress: print a progress bar on stderr.
@@ -117,6 +122,8 @@ def synthesize(
         raise ConfigError(None, f"noise must be >= 0, got {noise}")
     if not (math.isfinite(shape_error_mm) and shape_error_mm >= 0):
         raise ConfigError(None, f"shape error must be >= 0 mm, got {shape_error_mm}")
+    if not (math.isfinite(template_error) and 0 <= template_error < 50):
+        raise ConfigError(None, f"template error must be in [0, 50) percent, got {template_error}")
     seed = int(seed)
     if seed < 0:
         raise ConfigError(None, f"seed must be >= 0, got {seed}")
@@ -172,6 +179,21 @@ def synthesize(
             }
         )
     }
+    model_dir, urdf_name, tmp_model = urdf.parent, urdf.name, None
+    if template_error > 0:  # the tracker gets a generic template, not the rendered subject's model
+        import tempfile
+
+        from torchtrack.acquire.shape import shape_space, template_offset, write_model
+
+        space = shape_space(model)
+        offset = template_offset(space, template_error, seed)
+        tmp_model = Path(tempfile.mkdtemp(prefix="torchtrack-template-"))
+        write_model(model, space, torch.as_tensor(offset), tmp_model / "model", urdf_name=urdf.name)
+        model_dir = tmp_model / "model"
+        extra["synthetic"]["template_error_percent"] = float(template_error)
+        extra["synthetic"]["template_offset_log_scale"] = {
+            name: [float(v) for v in offset[p]] for p, name in enumerate(space.part_names)
+        }
     T = motion.n_frames
     bar = None
     if progress:
@@ -181,19 +203,24 @@ def synthesize(
             bar = tqdm(total=T, desc=f"synth {protocol}", unit="frame", file=sys.stderr)
         except ImportError:  # pragma: no cover
             bar = None
-    with SessionWriter(
-        out,
-        name=f"synthetic-{protocol}",
-        fps=motion.fps,
-        model_dir=urdf.parent,
-        urdf_name=urdf.name,
-        cameras=cams,
-        root_xyz=motion.root_xyz,
-        root_rpy=motion.root_rpy,
-        initial=initial,
-        extra=extra,
-        overwrite=overwrite,
-    ) as w:
+    try:  # the writer copies the model folder when it opens
+        writer = SessionWriter(
+            out,
+            name=f"synthetic-{protocol}",
+            fps=motion.fps,
+            model_dir=model_dir,
+            urdf_name=urdf_name,
+            cameras=cams,
+            root_xyz=motion.root_xyz,
+            root_rpy=motion.root_rpy,
+            initial=initial,
+            extra=extra,
+            overwrite=overwrite,
+        )
+    finally:
+        if tmp_model is not None:
+            shutil.rmtree(tmp_model, ignore_errors=True)
+    with writer as w:
         for ci, cam in enumerate(pcams):  # an empty-scene capture with its own noise draw
             w.write_background(
                 cam.name, quantize(renderer.backgrounds[ci], noise, np.random.default_rng([seed, 11, ci]))
@@ -240,6 +267,14 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="keep each part's rigid misfit in the shape error (a constant pose offset; removed by default)",
     )
     p.add_argument(
+        "--template-error",
+        type=float,
+        default=0.0,
+        dest="template_error",
+        metavar="PERCENT",
+        help="hand the tracker a generic template with segment lengths and girths PERCENT %% off the subject",
+    )
+    p.add_argument(
         "--rig", default="orthogonal3", help="orthogonal3, ring4, degenerate4 or a calibration.toml"
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing session")
@@ -267,6 +302,7 @@ def run_from_args(args: argparse.Namespace) -> Path:
         seed=args.seed,
         shape_error_mm=args.shape_error,
         shape_error_rigid=getattr(args, "shape_error_rigid", False),
+        template_error=getattr(args, "template_error", 0.0),
         rig=args.rig,
         overwrite=args.overwrite,
         progress=not getattr(args, "no_progress", False),

@@ -12,6 +12,9 @@ of the subject in the world and the working volume the rig should frame.
 * ``head`` — the head-motion case study: flexion, lateral bend and rotation of the neck,
   so a point on the chin traces a non-trivial 3D path.
 * ``mocap`` — a real tennis serve (:mod:`torchtrack.synth.mocap`) retargeted to the model.
+* ``acquire`` — the modelling protocol (``torchtrack acquire``): both arms held away from the
+  body and moved through their range (abduction, elbow flexion, forward flexion, axial
+  rotation), the head turning and nodding, so that every part is seen apart from the others.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ __all__ = [
     "twoarm",
     "head",
     "protocol_model",
+    "acquire",
 ]
 
 #: Radius of the groove in the glass plate (paper: 114.3 mm +- 0.5 mm).
@@ -45,7 +49,7 @@ SUBJECT_ROOT_XYZ = (0.0, 0.0, 1.0)
 #: Groove plate, in the torso (root) frame: centre of the circle, in front of the right side.
 GROOVE_CENTRE = (0.46, -0.24, 0.20)
 
-PROTOCOLS = ("groove", "twoarm", "head", "mocap")
+PROTOCOLS = ("groove", "twoarm", "head", "mocap", "acquire")
 
 
 @dataclass(frozen=True)
@@ -400,8 +404,48 @@ def head(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Motion
 
 # ---------------------------------------------------------------------------- dispatch
 
-_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150}
-_DEFAULT_FPS = {"groove": 30.0, "twoarm": 30.0, "head": 30.0, "mocap": 50.0}
+def acquire(model, n_frames: int = 60, fps: float = 30.0, seed: int = 0) -> Motion:
+    """The modelling protocol: arms apart from the body and moving through their range, head turning.
+
+    Keyframes (both arms alike, seeded small perturbations) joined by minimum-jerk segments over
+    the whole clip: arms abducted with straight elbows, elbows flexed, arms raised forward and
+    rotated, back out; the neck turns left and right and nods. Every arm keyframe holds the upper
+    arm at least 0.5 rad away from the torso, so each part shows its own outline in the front view.
+    """
+    names = list(model.joint_names)
+    J = {n: i for i, n in enumerate(names)}
+    arm = ["shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow"]
+    _index(names, [f"{s}_{a}" for s in "rl" for a in arm])
+    rng = np.random.default_rng(seed)
+    arm_keys = np.array(  # (flex, abd, rot, elbow)
+        [
+            [0.10, 0.55, 0.00, 0.20],
+            [0.00, 1.20, 0.00, 0.10],
+            [0.00, 1.20, 0.60, 1.40],
+            [0.80, 0.90, -0.40, 0.60],
+            [0.40, 0.70, 0.80, 1.60],
+            [0.10, 1.00, 0.00, 0.30],
+        ]
+    )
+    neck = {"neck_rot": [0.0, 0.7, -0.7, 0.0, 0.5, 0.0], "neck_flex": [0.0, 0.3, 0.3, -0.3, 0.0, 0.2]}
+    keys = np.zeros((len(arm_keys), len(names)))
+    for k, a in enumerate(arm):
+        keys[:, J[f"r_{a}"]] = arm_keys[:, k]
+        keys[:, J[f"l_{a}"]] = arm_keys[:, k]
+    for nm, vals in neck.items():
+        if nm in J:
+            keys[:, J[nm]] = vals
+    keys += rng.normal(0, 0.03, size=keys.shape) * (keys != 0)
+    q = _keyframe_path(keys, n_frames, fps, max(n_frames / fps, 1e-6))
+    lo = model.lower.detach().cpu().double().numpy()
+    hi = model.upper.detach().cpu().double().numpy()
+    margin = 0.02 * (hi - lo)
+    q = np.clip(q, lo + margin, hi - margin)
+    return Motion("acquire", "upper_body", tuple(names), q, float(fps))
+
+
+_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150, "acquire": 60}
+_DEFAULT_FPS = {"groove": 30.0, "twoarm": 30.0, "head": 30.0, "mocap": 50.0, "acquire": 30.0}
 
 
 def make_motion(
@@ -428,6 +472,8 @@ def make_motion(
         return twoarm(model, n, f, seed)
     if name == "head":
         return head(model, n, f, seed)
+    if name == "acquire":
+        return acquire(model, n, f, seed)
     from torchtrack.synth.mocap import tennis_serve
 
     return tennis_serve(model, n, f, seed)
