@@ -89,6 +89,7 @@ class BatchOptions:
         dtype: ``"float32"`` or ``"float64"``.
         frames: ``(start, end)`` frame range, end exclusive, or ``None`` for whole sessions.
         threads: torch CPU threads per worker.
+        model: a URDF every session is tracked with instead of its own model (``None``: its own).
     """
 
     config: Any
@@ -97,6 +98,7 @@ class BatchOptions:
     dtype: str = "float32"
     frames: tuple[int, int] | None = None
     threads: int = 1
+    model: str | None = None
 
 
 # ----------------------------------------------------------------------------------------
@@ -293,7 +295,7 @@ def _track(members: Sequence[tuple[str, str, str]], options: BatchOptions) -> st
         track_sessions(
             [s for _, s, _ in members], [o for _, _, o in members], options.config, overwrite=True,
             device=options.device, dtype=getattr(torch, options.dtype), frames=options.frames,
-            config_source=options.config_source,
+            config_source=options.config_source, model=options.model,
         )
     except Exception as exc:  # noqa: BLE001 - reported per session; the caller decides on retries
         return _one_line(exc)
@@ -654,6 +656,7 @@ def run_batch(
     frames: tuple[int, int] | None = None,
     config_source: str | None = None,
     echo: Callable[[str], None] = print,
+    model: str | os.PathLike | None = None,
 ) -> list[dict[str, Any]]:
     """Track every session under ``archive`` into ``root`` and write ``root/summary.csv``.
 
@@ -672,6 +675,7 @@ def run_batch(
         frames: ``(start, end)`` frame range, end exclusive (default: whole sessions).
         config_source: where the config came from (recorded in every run.json).
         echo: where progress lines go.
+        model: track every session with this URDF instead of its own model.
 
     Returns:
         The summary rows (dicts keyed by :data:`SUMMARY_COLUMNS`), sorted by session.
@@ -701,7 +705,10 @@ def run_batch(
     if dev.type == "cuda" and ray is None and not torch.cuda.is_available():
         raise TorchtrackError(None, f"device {device!r} asked for, but CUDA is not available here")
     config = (config or TrackerConfig()).replace(output={"progress": False})
-    options = BatchOptions(config, config_source or "defaults", str(device), dtype, frames, threads)
+    if model is not None and not Path(model).is_file():
+        raise TorchtrackError(model, "model URDF not found")
+    model = None if model is None else str(Path(model).resolve())
+    options = BatchOptions(config, config_source or "defaults", str(device), dtype, frames, threads, model)
 
     archive, root = Path(os.path.abspath(archive)), Path(os.path.abspath(root))
     if root.exists() and not root.is_dir():
@@ -787,6 +794,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--dtype", default="float32", choices=_DTYPES)
     parser.add_argument("--frames", nargs=2, type=int, metavar=("START", "END"), help="frame range, END exclusive")
+    parser.add_argument("--model", metavar="URDF", help="track every session with this model (e.g. from acquire)")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -797,7 +805,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     rows = run_batch(
         args.archive, args.out, config, batch_size=args.batch_size, workers=args.workers, threads=args.threads,
         ray=args.ray, device=args.device, dtype=args.dtype, frames=None if args.frames is None else tuple(args.frames),
-        config_source=args.config or "defaults", echo=lambda line: print(line, flush=True),
+        config_source=args.config or "defaults", echo=lambda line: print(line, flush=True), model=args.model,
     )
     sys.stdout.flush()
     return 0 if all(r["status"] == "done" for r in rows) else 1

@@ -61,7 +61,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
     dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
     infos = track_sessions(
         sessions, outs, config, overwrite=args.overwrite, device=args.device, dtype=dtype, frames=frames,
-        config_source=args.config or "defaults",
+        config_source=args.config or "defaults", model=args.model,
     )
     for o, info in zip(outs, infos):
         c = info["frame_counts"]
@@ -155,6 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=int, help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)"
     )
     p.add_argument("--export", type=_formats, metavar="FORMATS", help="also export, e.g. trc,mot,c3d,bvh")
+    p.add_argument("--model", metavar="URDF", help="track with this model (e.g. from 'torchtrack acquire')")
     p.set_defaults(func=_cmd_track)
 
     p = sub.add_parser("export", help="export a result folder to TRC, MOT, C3D or BVH")
@@ -181,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("playback", "draw a result: overlays per camera, a free-viewpoint animation, kinematics plots"),
         ("batch", "track every session of an archive (resumable; local workers or Ray)"),
         ("sweep", "run a config sweep over sessions and rank the settings"),
+        ("acquire", "estimate the subject's model from a session's images (the modelling phase)"),
     ):
         mod = importlib.import_module(f"torchtrack.{name}")  # light modules: heavy imports are deferred
         p = sub.add_parser(name, help=text)

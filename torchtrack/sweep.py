@@ -565,6 +565,7 @@ def run_sweep(
     max_batch: int | None = None,
     share_evidence: bool = True,
     log: Callable[[str], None] = print,
+    model: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """Track every session under every setting, evaluate, rank and write the tables.
 
@@ -583,6 +584,7 @@ def run_sweep(
         share_evidence: the settings of a run share each session's image evidence, extracted in the union of
             their regions of interest; False: each its own (results identical to separate runs, slower).
         log: where the lines of the report go.
+        model: track every session with this URDF instead of its own model.
 
     Returns:
         the ranked rows: ``rank``, ``index``, ``setting``, ``values``, the metrics, ``run`` and ``sessions``
@@ -668,7 +670,7 @@ def run_sweep(
         track_sessions(
             [p for _, p, _ in elems], [out / s.name / lab for s, _, lab in elems], configs,
             overwrite=overwrite or resume, device=device, dtype=dtype, frames=spec.frames,
-            config_source=f"{spec.path} ({spec.base_source})", share_evidence=share_evidence,
+            config_source=f"{spec.path} ({spec.base_source})", share_evidence=share_evidence, model=model,
         )
 
     rows = []
@@ -711,6 +713,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "(slower)",
     )
     parser.add_argument("--dry-run", action="store_true", help="check the sweep file and print the plan only")
+    parser.add_argument("--model", metavar="URDF", help="track every session with this model (e.g. from acquire)")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -735,6 +738,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         spec, args.out, rank_by=args.rank_by, overwrite=args.overwrite, resume=args.resume, device=args.device,
         dtype={"float32": torch.float32, "float64": torch.float64}[args.dtype],
         progress=False if args.no_progress else None, run_logs=args.run_logs, max_batch=args.max_batch,
-        share_evidence=not args.separate_evidence,
+        share_evidence=not args.separate_evidence, model=args.model,
     )
     return 0
