@@ -11,7 +11,8 @@ The model's outline points are its surface nodes on their part's occluding conto
 on the silhouette outline of the whole model (:func:`torchtrack.appearance.synthesize_appearance`,
 which resolves occlusion between parts), each moved to the exact rim of its local
 cross-section (centre ``x - rho n``, rim ``centre + rho n_perp`` with ``n_perp`` the normal
-made orthogonal to the viewing ray). Which nodes they are is decided without gradient, at
+made orthogonal to the viewing ray; on a limb's side the ray's component along the part's axis
+is left out, so that the rim stays on the node's cross-section). Which nodes they are is decided without gradient, at
 the current estimate, before each of a few rounds of :class:`torch.optim.LBFGS`; within a
 round the residuals are differentiable in the shape (through the part maps, the joint
 origins and the forward kinematics written here) and in the poses.
@@ -49,7 +50,9 @@ class FitSettings:
         rounds: outline selections, each followed by an L-BFGS run.
         iterations: L-BFGS iterations per round.
         huber_px: the Huber loss is quadratic below this residual (pixels).
-        gate_px: outline points farther than this from the observed outline are left out of a round.
+        gate_px: outline points farther than this from the observed outline are left out of a round ...
+        min_gate_px: ... and, once the fit is close, those farther than six times the median residual, but
+            not less than this.
         contour_cos: nodes with ``|n . ray|`` below this are occluding-contour candidates.
         prior: weight of ``sum theta^2`` (pulls unobserved shape towards the template).
         min_points: a part needs this many outline points over all frames ...
@@ -61,6 +64,7 @@ class FitSettings:
     iterations: int = 30
     huber_px: float = 1.5
     gate_px: float = 25.0
+    min_gate_px: float = 2.0
     contour_cos: float = 0.3
     prior: float = 0.02
     min_points: int = 60
@@ -349,11 +353,17 @@ def fit_shape(
             x, n = app.x[ti, ni], app.n[ti, ni]
             ray = x - cameras.centres.to(dt)[ci]
             ray = ray / ray.norm(dim=-1, keepdim=True)
-            n_perp = n - (n * ray).sum(-1, keepdim=True) * ray
+            # on a limb's side the rim lies on the node's cross-section, the circle about the part's axis:
+            # the ray counts only across the axis there; on a rounded end the rim is the sphere's
+            u = torch.as_tensor(space.axis, dtype=dt)[node_part[ni]]
+            u_w = (R[ti, node_link[ni]] @ u[..., None])[..., 0]
+            side = (n * u_w).sum(-1, keepdim=True).abs() < 0.5
+            ray_p = ray - (ray * u_w).sum(-1, keepdim=True) * u_w
+            ray_p = torch.where(side, ray_p / ray_p.norm(dim=-1, keepdim=True).clamp_min(1e-9), ray)
+            n_perp = n - (n * ray_p).sum(-1, keepdim=True) * ray_p
             n_perp = n_perp / n_perp.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             from torchtrack.acquire.shape import girth
 
-            u = torch.as_tensor(space.axis, dtype=dt)[node_part[ni]]
             tt = (nodes[ni] * u).sum(-1) / torch.as_tensor(space.length, dtype=dt)[node_part[ni]]
             r_loc = rho[ni] * girth(theta[node_part[ni]], tt)
             delta = r_loc[:, None] * (n_perp - n)
@@ -382,7 +392,11 @@ def fit_shape(
         ti, ci, ni, delta = select(theta, q)
         with torch.no_grad():
             r, ok = residuals(theta, q, ti, ci, ni, delta)
-            keep = ok & (r.abs() < settings.gate_px)
+            # the gate follows the fit: wide at the start, then a few times the median residual, which
+            # drops the nodes taken for outline points that are not on it (where parts meet)
+            med = float(r[ok].abs().median()) if ok.any() else settings.gate_px
+            gate = min(settings.gate_px, max(settings.min_gate_px, 6.0 * med))
+            keep = ok & (r.abs() < gate)
         ti, ci, ni, delta = ti[keep], ci[keep], ni[keep], delta[keep]
         if rnd == 0 and settings.fit_shape:
             part = node_part[ni]
@@ -390,9 +404,10 @@ def fit_shape(
             cams = torch.zeros(P, C, dtype=torch.bool)
             cams[part, ci] = True
             estimated = (counts >= settings.min_points) & (cams.sum(1) >= settings.min_cameras)
+        keep_idx = (ti, ci, ni, delta)
         lf, gf, qv = length_free.clone(), girth_free.clone(), q.clone()
         free = [x for x, on in ((lf, settings.fit_shape), (gf, settings.fit_shape), (qv, not hold_q)) if on]
-        if not free or len(ti) == 0:
+        if not free or len(ti) == 0 or settings.iterations < 1:
             break
         for x in free:
             x.requires_grad_(True)
@@ -408,7 +423,6 @@ def fit_shape(
 
         cost = _lbfgs(free, objective, settings.iterations)
         length_free, girth_free, q = lf.detach(), gf.detach(), qv.detach()
-        keep_idx = (ti, ci, ni, delta)
 
     theta = assemble(length_free, girth_free).detach()
     ti, ci, ni, delta = keep_idx

@@ -95,10 +95,14 @@ def select_frames(q: np.ndarray, n: int, candidates: np.ndarray | None = None) -
         return idx
     chosen = [idx[0]]
     d = np.linalg.norm(q[idx] - q[idx[0]], axis=1)
+    d[0] = -1.0
     for _ in range(n - 1):
         j = int(np.argmax(d))
+        if d[j] < 0:
+            break
         chosen.append(idx[j])
         d = np.minimum(d, np.linalg.norm(q[idx] - q[idx[j]], axis=1))
+        d[j] = -1.0  # equal poses are all taken before any is taken twice
     return np.sort(np.array(chosen))
 
 

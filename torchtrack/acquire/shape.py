@@ -70,6 +70,8 @@ class ShapeSpace:
         origin_part: (L,) the part whose map moves each link's joint origin (its parent's part, or -1).
         length_group: (P,) parts with equal entries share their length parameter (left and right).
         radius: (P, 3) template mean radius (metres) at the stations, from the part's mesh.
+        bands: per part and station, ``(t, r)``: the normalised axial coordinates and radial distances of the
+            mesh vertices within 0.04 of the station, over which a radius is averaged.
     """
 
     part_names: tuple[str, ...]
@@ -81,6 +83,7 @@ class ShapeSpace:
     origin_part: np.ndarray
     length_group: np.ndarray
     radius: np.ndarray
+    bands: tuple = ()
 
     @property
     def n_parts(self) -> int:
@@ -102,18 +105,23 @@ def _mirror_name(name: str) -> str | None:
     return None
 
 
-def _station_radii(v: np.ndarray, axis: np.ndarray, ell: float) -> np.ndarray:
-    """(3,) mean radial distance of the vertices nearest each station (metres)."""
+def _station_bands(v: np.ndarray, axis: np.ndarray, ell: float) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Per station, ``(t, r)`` of the vertices within 0.04 of it (the nearest ring when none is)."""
     a = v @ axis
     r = np.linalg.norm(v - a[:, None] * axis, axis=1)
     t = a / ell
-    out = np.zeros(len(STATIONS))
-    for k, centre in enumerate(STATIONS):
-        near = np.abs(t - centre) < 0.08
+    out = []
+    for centre in STATIONS:
+        near = np.abs(t - centre) < 0.04
         if not near.any():
             near = np.abs(t - centre) <= np.abs(t - centre).min() + 1e-9
-        out[k] = float(r[near].mean())
-    return out
+        out.append((t[near], r[near]))
+    return tuple(out)
+
+
+def _station_radii(v: np.ndarray, axis: np.ndarray, ell: float) -> np.ndarray:
+    """(3,) mean radial distance of the vertices near each station (metres)."""
+    return np.array([float(r.mean()) for _, r in _station_bands(v, axis, ell)])
 
 
 def shape_space(model, *, symmetric: bool = True) -> ShapeSpace:
@@ -142,7 +150,7 @@ def shape_space(model, *, symmetric: bool = True) -> ShapeSpace:
     for c in range(L):
         if parent[c] >= 0:
             children.setdefault(int(parent[c]), []).append(c)
-    axes, lengths, radii = [], [], []
+    axes, lengths, radii, bands = [], [], [], []
     for name in parts:
         li = index[name]
         v = np.asarray(model.part_meshes[name].vertices, dtype=np.float64)
@@ -162,7 +170,8 @@ def shape_space(model, *, symmetric: bool = True) -> ShapeSpace:
         ell = max(ell, 1e-3)
         axes.append(u)
         lengths.append(ell)
-        radii.append(_station_radii(v, u, ell))
+        bands.append(_station_bands(v, u, ell))
+        radii.append([float(r.mean()) for _, r in bands[-1]])
     link_part = np.array([part_of.get(n, -1) for n in names])
     origin_part = np.array([link_part[parent[c]] if parent[c] >= 0 else -1 for c in range(L)])
     group = np.arange(len(parts))
@@ -181,6 +190,7 @@ def shape_space(model, *, symmetric: bool = True) -> ShapeSpace:
         origin_part=origin_part,
         length_group=group,
         radius=np.array(radii).reshape(-1, len(STATIONS)),
+        bands=tuple(bands),
     )
 
 
@@ -256,15 +266,20 @@ def joint_origins(space: ShapeSpace, theta: torch.Tensor) -> torch.Tensor:
 
 
 def part_dimensions(space: ShapeSpace, theta) -> dict[str, dict[str, float]]:
-    """Each part's segment length and station radii (millimetres) under ``theta: (P, 4)``."""
-    th = np.asarray(torch.as_tensor(theta).detach().cpu().double())
+    """Each part's segment length and station radii (millimetres) under ``theta: (P, 4)``.
+
+    A radius is the mean radial distance of the template's mesh vertices near the station, each
+    scaled by the girth at its own axial coordinate: what the same measurement gives on the
+    written mesh.
+    """
+    th = torch.as_tensor(np.asarray(torch.as_tensor(theta).detach().cpu(), dtype=np.float64))
     out = {}
     for p, name in enumerate(space.part_names):
-        g = np.exp(th[p, 1:])
-        out[name] = {
-            "length_mm": float(1e3 * space.length[p] * math.exp(th[p, 0])),
-            **{f"radius_{k}_mm": float(1e3 * space.radius[p, k] * g[k]) for k in range(len(STATIONS))},
-        }
+        radii = {}
+        for k, (t, r) in enumerate(space.bands[p]):
+            g = girth(th[p].expand(len(t), N_SHAPE), torch.as_tensor(t)).numpy()
+            radii[f"radius_{k}_mm"] = float(1e3 * np.mean(r * g))
+        out[name] = {"length_mm": float(1e3 * space.length[p] * math.exp(float(th[p, 0]))), **radii}
     return out
 
 
