@@ -251,6 +251,34 @@ def test_parts_never_seen_keep_the_template(tmp_path):
     assert torch.isfinite(fit.q).all() and torch.isfinite(fit.residual_px).all()
 
 
+def test_acquire_protocol_keeps_the_arms_apart():
+    from torchtrack.synth.protocols import acquire as protocol
+
+    model = BodyModel.from_urdf(upper_body_urdf(), dtype=torch.float64)
+    m = protocol(model, n_frames=150, fps=30.0, seed=0)
+    j = {n: i for i, n in enumerate(m.joint_names)}
+    assert m.q.shape == (150, model.n_dof)
+    assert (m.q >= model.lower.numpy()).all() and (m.q <= model.upper.numpy()).all()
+    for side in "rl":
+        assert m.q[:, j[f"{side}_shoulder_abd"]].min() > 0.45  # upper arms held away from the torso
+        assert np.ptp(m.q[:, j[f"{side}_elbow"]]) > 1.0  # elbows through their range
+    assert np.ptp(m.q[:, j["neck_rot"]]) > 1.0
+    assert np.abs(np.diff(m.q, axis=0)).max() < 0.1  # smooth at 30 frames/s
+
+
+def test_a_template_error_session_hands_over_an_offset_model(acquire_session):
+    from torchtrack.io import open_session
+
+    s = open_session(acquire_session)
+    off = s.extra["synthetic"]["template_offset_log_scale"]
+    model = BodyModel.from_urdf(s.urdf_path, dtype=torch.float64)
+    truth = BodyModel.from_urdf(upper_body_urdf(), dtype=torch.float64)
+    a, b = shape_space(model), shape_space(truth)
+    for p, name in enumerate(a.part_names):
+        assert a.length[p] / b.length[p] == pytest.approx(math.exp(off[name][0]), rel=1e-4)
+        assert abs(math.log(a.length[p] / b.length[p])) == pytest.approx(math.log(1.05), rel=1e-3)
+
+
 # -- the command -----------------------------------------------------------------------------
 
 

@@ -8,7 +8,7 @@ session's own URDF, or ``--template``):
    in joint space (farthest-point sampling, frame 0 first): limbs in many positions;
 3. shape and the poses of those frames are fitted jointly to the observed outlines
    (:func:`torchtrack.acquire.fit.fit_shape`);
-4. steps 1-3 repeat once with the fitted model, whose poses track better.
+4. with ``rounds > 1``, steps 1 and 3 repeat with the fitted model, whose poses track better.
 
 The standard deviation of each fitted value is the spread of the estimates from three
 interleaved thirds of the frames (each refitted for shape with the poses held) divided by
@@ -21,6 +21,7 @@ fitted joint origins), ``meshes/<part>.obj`` and ``acquire.json``, written atomi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -50,7 +51,8 @@ def observed_outlines(session, frames) -> tuple[torch.Tensor, np.ndarray]:
         frames: the T frame numbers.
 
     Returns:
-        ``sdt: (T, C, H, W)`` float32 (pixels; infinite where a camera saw no silhouette) and
+        ``sdt: (T, C, H, W)`` float16 (pixels; infinite where a camera saw no silhouette or beyond
+        64 px of its box; half precision keeps 0.02 px near the outline, where the fit samples it) and
         ``area: (T, C)`` silhouette areas (pixels).
     """
     from torchtrack.evidence.silhouette import BackgroundModel, subtract_background
@@ -58,7 +60,7 @@ def observed_outlines(session, frames) -> tuple[torch.Tensor, np.ndarray]:
     C = len(session.camera_names)
     W = max(session.camera_size(c)[0] for c in range(C))
     H = max(session.camera_size(c)[1] for c in range(C))
-    sdt = torch.full((len(frames), C, H, W), float("inf"))
+    sdt = torch.full((len(frames), C, H, W), float("inf"), dtype=torch.float16)
     area = np.zeros((len(frames), C))
     bgs = []
     for c in range(C):
@@ -154,7 +156,7 @@ def acquire(
     symmetric: bool = True,
     overwrite: bool = False,
     n_frames: int = DEFAULT_FRAMES,
-    rounds: int = 2,
+    rounds: int = 1,
     settings: FitSettings | None = None,
     progress: bool = True,
 ) -> dict:
@@ -179,7 +181,7 @@ def acquire(
     from torchtrack.model import BodyModel
 
     settings = FitSettings() if settings is None else settings
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     out = Path(out)
     if out.exists() and not overwrite:
         raise TorchtrackError(out, "exists; pass --overwrite to replace it")
@@ -214,7 +216,10 @@ def acquire(
             t0 = time.perf_counter()
             sdt0, _ = observed_outlines(session, [0])
             q_init = torch.as_tensor(session.initial_q(), dtype=torch.float64)[None]
-            first = fit_shape(model, space, cameras, root, sdt0, q_init, theta, settings)
+            quick = dataclasses.replace(
+                settings, rounds=min(settings.rounds, 3), iterations=min(settings.iterations, 20)
+            )
+            first = fit_shape(model, space, cameras, root, sdt0, q_init, theta, quick)
             theta = first.theta
             urdf = write_model(model, space, theta, work / "model-first", urdf_name="subject.urdf")
             timings["first_frame_s"] = time.perf_counter() - t0
@@ -254,7 +259,8 @@ def acquire(
                 continue
             sub = fit_shape(
                 model, space, cameras, root, sdt, fit.q, theta,
-                FitSettings(**{**settings.__dict__, "rounds": 1}), hold_q=True, frame_weight=w,
+                dataclasses.replace(settings, rounds=1, iterations=min(settings.iterations, 15)), hold_q=True,
+                frame_weight=w,
             )
             parts.append(sub.theta)
         timings["spread_s"] = time.perf_counter() - t0
@@ -279,6 +285,7 @@ def acquire(
         }
     missing = [n for p, n in enumerate(space.part_names) if not fit.estimated[p]]
     timings["total_s"] = time.perf_counter() - t_start
+    timings["cpu_s"] = time.process_time() - cpu_start  # this process's CPU time, all its threads
     info = {
         "session": str(session.root),
         "template": str(template_path),

@@ -404,11 +404,12 @@ def head(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Motion
 
 # ---------------------------------------------------------------------------- dispatch
 
-def acquire(model, n_frames: int = 60, fps: float = 30.0, seed: int = 0) -> Motion:
+def acquire(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Motion:
     """The modelling protocol: arms apart from the body and moving through their range, head turning.
 
     Keyframes (both arms alike, seeded small perturbations) joined by minimum-jerk segments over
-    the whole clip: arms abducted with straight elbows, elbows flexed, arms raised forward and
+    the whole clip (150 frames at 30 fps by default: about a second per movement; fewer frames
+    play it faster): arms abducted with straight elbows, elbows flexed, arms raised forward and
     rotated, back out; the neck turns left and right and nods. Every arm keyframe holds the upper
     arm at least 0.5 rad away from the torso, so each part shows its own outline in the front view.
     """
@@ -444,7 +445,7 @@ def acquire(model, n_frames: int = 60, fps: float = 30.0, seed: int = 0) -> Moti
     return Motion("acquire", "upper_body", tuple(names), q, float(fps))
 
 
-_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150, "acquire": 60}
+_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150, "acquire": 150}
 _DEFAULT_FPS = {"groove": 30.0, "twoarm": 30.0, "head": 30.0, "mocap": 50.0, "acquire": 30.0}
 
 
