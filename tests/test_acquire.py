@@ -333,3 +333,15 @@ def test_track_with_another_model_records_it(acquire_session, tmp_path):
     (info,) = track_sessions([acquire_session], [tmp_path / "r"], config, frames=(0, 2), model=upper_body_urdf())
     assert info["model"] == str(upper_body_urdf().resolve())
     assert json.loads((tmp_path / "r" / "run.json").read_text())["model"] == info["model"]
+
+
+def test_batch_and_sweep_take_a_model(tmp_path):
+    from torchtrack.batch import run_batch
+    from torchtrack.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["track", "s", "--out", "o", "--model", "m.urdf"]).model == "m.urdf"
+    assert parser.parse_args(["batch", "a", "--out", "o", "--model", "m.urdf"]).model == "m.urdf"
+    assert parser.parse_args(["sweep", "s.toml", "--model", "m.urdf"]).model == "m.urdf"
+    with pytest.raises(TorchtrackError, match="model URDF not found"):
+        run_batch(tmp_path, tmp_path / "out", model=tmp_path / "missing.urdf")

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from torchtrack.acquire.shape import N_SHAPE, ShapeSpace, deform_normals, deform_points, joint_origins
+from torchtrack.acquire.shape import N_SHAPE, ShapeSpace, deform_normals, deform_points, girth, joint_origins
 
 __all__ = [
     "FitSettings",
@@ -362,8 +362,6 @@ def fit_shape(
             ray_p = torch.where(side, ray_p / ray_p.norm(dim=-1, keepdim=True).clamp_min(1e-9), ray)
             n_perp = n - (n * ray_p).sum(-1, keepdim=True) * ray_p
             n_perp = n_perp / n_perp.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-            from torchtrack.acquire.shape import girth
-
             tt = (nodes[ni] * u).sum(-1) / torch.as_tensor(space.length, dtype=dt)[node_part[ni]]
             r_loc = rho[ni] * girth(theta[node_part[ni]], tt)
             delta = r_loc[:, None] * (n_perp - n)
