@@ -222,6 +222,7 @@ class _Plan:
 
 def _plan(archive: Path, root: Path, options: BatchOptions, batch_size: int) -> _Plan:
     from torchtrack.io import open_session
+    from torchtrack.io.outputs import check_output_folder
 
     found = find_sessions(archive, exclude=[root])
     if not found:
@@ -247,6 +248,7 @@ def _plan(archive: Path, root: Path, options: BatchOptions, batch_size: int) -> 
             done.add(rel)
             continue
         try:
+            check_output_folder(out)
             session = open_session(sdir, allow_outside_meshes=allow)
             if options.frames is not None:
                 start, end = options.frames
@@ -296,7 +298,9 @@ def _track(members: Sequence[tuple[str, str, str]], options: BatchOptions) -> st
             config_source=options.config_source,
         )
     except Exception as exc:  # noqa: BLE001 - reported per session; the caller decides on retries
-        return _one_line(exc)
+        from torchtrack.limits import memory_error_message
+
+        return memory_error_message(exc) or _one_line(exc)
     return None
 
 
@@ -709,7 +713,10 @@ def run_batch(
     if Path(os.path.realpath(root)) == Path(os.path.realpath(archive)):
         raise TorchtrackError(root, "the results root is the archive itself; choose another --out")
     find_sessions(archive)  # a missing archive fails before the results root is made
-    root.mkdir(parents=True, exist_ok=True)
+    from torchtrack.io.outputs import check_output_folder, make_folder
+
+    check_output_folder(root, files=("summary.csv", _LOCK_NAME))  # before any work, not when it is done
+    make_folder(root)
     lock = _lock(root)
     try:
         for p in root.glob(".summary.csv.*.tmp"):  # left by a killed run
@@ -787,6 +794,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--dtype", default="float32", choices=_DTYPES)
     parser.add_argument("--frames", nargs=2, type=int, metavar=("START", "END"), help="frame range, END exclusive")
+    parser.add_argument(
+        "--max-memory", metavar="SIZE",
+        help="stop a worker's session with an error beyond this much memory per process, e.g. 8G",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:

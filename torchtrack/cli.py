@@ -18,11 +18,16 @@ __all__ = ["main", "build_parser"]
 
 def _cmd_validate(args: argparse.Namespace) -> int:
     from torchtrack.io import describe_session, open_session
+    from torchtrack.io.preflight import check_trackable
 
     session = open_session(args.session, allow_outside_meshes=args.allow_outside_meshes)
     model = session.load_model()
+    check_trackable(session, model)  # what track refuses, validate refuses
     for cam in session.camera_names:  # decode one frame per camera: catches unreadable videos early
         session.frame(cam, 0)
+        session.background(cam)
+        session.mask(cam, 0)
+    session.ground_truth()
     print(describe_session(session))
     print(f"model: {len(model.part_names)} parts, {model.nodes_local.shape[0]} surface nodes")
     print("ok")
@@ -101,11 +106,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from torchtrack.evaluate import evaluate, format_evaluation
+    from torchtrack.io.outputs import check_output_folder
     from torchtrack.io.results import atomic_write_text
 
+    out = Path(args.json) if args.json else Path(args.results) / "eval.json"
+    check_output_folder(out.parent, files=(out.name,))  # before the work, not after it
     ev = evaluate(args.session, args.results)
     print(format_evaluation(ev))
-    out = Path(args.json) if args.json else Path(args.results) / "eval.json"
     atomic_write_text(out, ev.to_json())
     print(f"\nwrote {out}")
     return 0
@@ -155,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=int, help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)"
     )
     p.add_argument("--export", type=_formats, metavar="FORMATS", help="also export, e.g. trc,mot,c3d,bvh")
+    p.add_argument("--max-memory", metavar="SIZE", help="stop with an error beyond this much memory, e.g. 8G")
     p.set_defaults(func=_cmd_track)
 
     p = sub.add_parser("export", help="export a result folder to TRC, MOT, C3D or BVH")
@@ -192,10 +200,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from torchtrack import limits
+
     try:
+        limits.apply_from(getattr(args, "max_memory", None))
         return int(args.func(args) or 0)
     except TorchtrackError as exc:
         print(f"torchtrack: error: {exc}", file=sys.stderr)
+        return 2
+    except (MemoryError, RuntimeError) as exc:
+        message = limits.memory_error_message(exc)
+        if message is None:
+            raise
+        print(f"torchtrack: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("torchtrack: interrupted", file=sys.stderr)

@@ -58,24 +58,58 @@ def _stats(err: np.ndarray) -> tuple[float, float, float, float]:
     return float(err.mean()), float(err.std()), float(err.max()), float(math.sqrt((err**2).mean()))
 
 
+def _session_and_ground_truth(session_dir: Path, results_dir: Path):
+    """The opened session and its ground truth, after checking that ``results_dir`` is a finished result.
+
+    The ground truth is read through the session (:meth:`~torchtrack.io.Session.ground_truth`): its
+    files must lie inside the session folder and its frames within the session's frames.
+    """
+    from torchtrack.io import open_session
+
+    if not results_dir.is_dir():
+        raise TorchtrackError(results_dir, "result folder not found" if not results_dir.exists() else "not a folder")
+    run_path = results_dir / "run.json"
+    if not run_path.is_file():
+        raise TorchtrackError(run_path, "missing: not a finished torchtrack result folder (run.json marks one)")
+    for name in ("links.csv", "joints.csv"):
+        if not (results_dir / name).is_file():
+            raise TorchtrackError(results_dir / name, "missing: not a finished torchtrack result folder")
+    allow = False
+    try:
+        info = json.loads(run_path.read_text(encoding="utf-8"))
+        allow = bool(info["config"]["model"]["allow_outside_meshes"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # an older or foreign run.json: meshes stay confined
+    gt_dir = session_dir / "ground_truth"
+    if not (gt_dir / "links.csv").is_file():
+        raise TorchtrackError(gt_dir / "links.csv", "the session has no ground truth to evaluate against")
+    session = open_session(session_dir, allow_outside_meshes=allow)
+    gt = session.ground_truth()
+    if gt is None or gt.links is None:
+        raise TorchtrackError(gt_dir / "links.csv", "the session has no ground truth to evaluate against")
+    return session, gt
+
+
 def evaluate(session_dir: str | Path, results_dir: str | Path, frames: np.ndarray | None = None) -> Evaluation:
     """Compare ``results_dir``'s joints.csv and links.csv with ``session_dir/ground_truth``.
 
     Args:
         session_dir: the session folder (must have ground_truth/).
-        results_dir: a folder written by ``torchtrack track``.
+        results_dir: a folder written by ``torchtrack track`` (complete: it holds ``run.json``).
         frames: restrict to these frame numbers (default: all frames present in both).
+
+    Raises:
+        TorchtrackError: no ``run.json`` in ``results_dir``, a session that does not validate, ground
+            truth or results outside the session (a link leading out, frames past its end), no frame in
+            common.
     """
     from torchtrack.io import read_joints_csv, read_links_csv
 
     session_dir, results_dir = Path(session_dir), Path(results_dir)
-    gt_dir = session_dir / "ground_truth"
-    if not (gt_dir / "links.csv").is_file():
-        raise TorchtrackError(gt_dir / "links.csv", "the session has no ground truth to evaluate against")
-    for name in ("links.csv", "joints.csv"):
-        if not (results_dir / name).is_file():
-            raise TorchtrackError(results_dir / name, "missing: not a finished torchtrack result folder")
-    gt_l, est_l = read_links_csv(gt_dir / "links.csv"), read_links_csv(results_dir / "links.csv")
+    session, gt = _session_and_ground_truth(session_dir, results_dir)
+    gt_l, gt_j = gt.links, gt.joints
+    last = session.n_frames - 1
+    est_l = read_links_csv(results_dir / "links.csv", max_frame=last)
     common = np.intersect1d(np.asarray(gt_l.frames), np.asarray(est_l.frames))
     if frames is not None:
         common = np.intersect1d(common, np.asarray(frames))
@@ -91,8 +125,8 @@ def evaluate(session_dir: str | Path, results_dir: str | Path, frames: np.ndarra
         b = np.asarray(est_l.positions)[ei, est_l.link_names.index(name)]
         links.append(LinkError(name, *_stats(np.linalg.norm(a - b, axis=-1) * 1000.0)))
     joints = []
-    if (gt_dir / "joints.csv").is_file():
-        gt_j, est_j = read_joints_csv(gt_dir / "joints.csv"), read_joints_csv(results_dir / "joints.csv")
+    if gt_j is not None:
+        est_j = read_joints_csv(results_dir / "joints.csv", max_frame=last)
         common_j = np.intersect1d(np.intersect1d(common, np.asarray(gt_j.frames)), np.asarray(est_j.frames))
         gi = np.searchsorted(np.asarray(gt_j.frames), common_j)
         ei = np.searchsorted(np.asarray(est_j.frames), common_j)

@@ -150,6 +150,8 @@ def track_sessions(
     from tqdm.auto import tqdm
 
     from torchtrack.io import open_session, write_results
+    from torchtrack.io.outputs import ResultFolders
+    from torchtrack.io.preflight import check_trackable
     from torchtrack.io.results import atomic_write_text
     from torchtrack.tblog import RunLogger
     from torchtrack.tracker import Tracker, initial_state, shared_config
@@ -165,11 +167,7 @@ def track_sessions(
     if len(set(resolved)) != len(resolved):
         dup = next(o for o in resolved if resolved.count(o) > 1)
         raise TorchtrackError(dup, "two sessions would write the same result folder (same folder name?)")
-    for o in out_dirs:
-        if o.exists() and not o.is_dir():
-            raise TorchtrackError(o, "the result folder is a file")
-        if (o / "run.json").exists() and not overwrite:
-            raise TorchtrackError(o, "results exist; pass --overwrite to replace them")
+    folders = ResultFolders(out_dirs, overwrite=overwrite)  # checked before anything is read or written
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
@@ -195,6 +193,7 @@ def track_sessions(
 
     t_setup = time.perf_counter()
     model = first.load_model(node_budget=config.model.node_budget, dtype=dtype, device=device)
+    check_trackable(first, model)  # the sessions share this model
     cameras = first.cameras.to(device=device, dtype=dtype)
     root = torch.as_tensor(first.root_pose(), dtype=dtype, device=device)
     q0 = torch.stack([model.q_from_dict(s.initial) for s in sessions]).to(device=device, dtype=dtype)
@@ -206,8 +205,8 @@ def track_sessions(
         model, cameras, configs, first.fps, root, backgrounds, sources=sources, share_evidence=share_evidence
     )
     u0, P0 = initial_state(model, q0, configs)
+    folders.create()  # validation is over: from here on, a failure discards what was written
     for o in out_dirs:
-        o.mkdir(parents=True, exist_ok=True)
         if overwrite and (o / "tb").is_dir():
             shutil.rmtree(o / "tb")  # no mix of old and new TensorBoard runs
     logger = RunLogger(out_dirs, model.part_names, list(cameras.names)) if config.output.tensorboard else None
@@ -218,6 +217,7 @@ def track_sessions(
     t_run = time.perf_counter()
     bar = tqdm(total=end - start, desc="tracking", unit="frame", disable=not config.output.progress)
     source = _frame_source(opened, cameras)
+    finished = False
     try:
         for rep in tracker.motion_estimation(start, end, u0, P0, source):
             for key, v in rep.timings.items():
@@ -237,12 +237,15 @@ def track_sessions(
                  "selected": selected}
             )
             bar.update(1)
+        finished = True
     finally:
         source.close()
         tracker.close()
         bar.close()
         if logger is not None:
             logger.close()
+        if not finished:
+            folders.discard_all()
     run_s = time.perf_counter() - t_run
 
     frames_arr = np.array([r["frame"] for r in reports])
@@ -290,8 +293,9 @@ def track_sessions(
                 o, joint_names=model.joint_names, frames=fr, times=fr / s.fps, q=q.numpy(),
                 link_names=model.link_names, link_poses=poses.numpy(), run_info=info, overwrite=overwrite,
             )
-        except TorchtrackError as exc:  # one bad session does not cost the others their results
-            failures.append(str(exc))
+        except (TorchtrackError, OSError) as exc:  # one bad session does not cost the others their results
+            folders.discard(o)
+            failures.append(str(exc) if isinstance(exc, TorchtrackError) else f"{o}: cannot write ({exc.strerror})")
             continue
         infos.append(info)
     if failures:

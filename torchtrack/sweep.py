@@ -66,12 +66,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from torchtrack._files import short_repr
 from torchtrack.errors import ConfigError, TorchtrackError
 
 __all__ = [
     "METRICS",
     "Setting",
     "SweepSpec",
+    "MAX_SETTINGS",
+    "count_settings",
     "load_sweep",
     "plan_runs",
     "run_sweep",
@@ -231,11 +234,28 @@ def _parse_synthetic(path: Path, data) -> tuple[SyntheticSession, ...]:
     return tuple(out)
 
 
-def load_sweep(path: str | Path) -> SweepSpec:
+#: Most settings a sweep may expand to unless told otherwise (``--max-settings``).
+MAX_SETTINGS = 10_000
+
+
+def count_settings(grid_sizes: Sequence[int], n_listed: int) -> int:
+    """Settings of a sweep: the product of the grid's value counts (none without a grid), plus the list's.
+
+    >>> count_settings([3, 4], 2)
+    14
+    """
+    return (math.prod(grid_sizes) if grid_sizes else 0) + n_listed
+
+
+def load_sweep(path: str | Path, *, max_settings: int = MAX_SETTINGS) -> SweepSpec:
     """Read and validate a sweep file: every setting is checked before any work starts.
 
+    The settings are counted before anything is expanded: a sweep of more than ``max_settings`` is
+    refused at once, however large its grid.
+
     Raises:
-        ConfigError: an unknown table or key, a bad value, an empty grid, a setting the config rejects.
+        ConfigError: an unknown table or key, a bad value, an empty grid, more than ``max_settings``
+            settings, a setting the config rejects.
     """
     from torchtrack._files import read_toml
     from torchtrack.config import config_to_dict, load_config
@@ -289,14 +309,23 @@ def load_sweep(path: str | Path) -> SweepSpec:
     grid = _flatten(path, "grid", grid_doc)
     for key, values in grid.items():
         if not isinstance(values, list):
-            raise ConfigError(path, f"[grid] {key} must be an array of values, got {values!r}")
+            raise ConfigError(path, f"[grid] {key} must be an array of values, got {short_repr(values)}")
         if not values:
             raise ConfigError(path, f"[grid] {key} is an empty array: nothing to sweep")
-        for v in values:  # each value on its own: the error names the key and the value
-            _checked_config(path, base, {key: v}, f"[grid] {key}")
     entries = doc.get("list", [])
     if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
         raise ConfigError(path, "[[list]] must be an array of tables")
+    n_settings = count_settings([len(v) for v in grid.values()], len(entries))
+    if n_settings > max_settings:
+        sizes = " x ".join(str(len(v)) for v in grid.values()) or "0"
+        raise ConfigError(
+            path,
+            f"the sweep has {n_settings} settings ([grid] {sizes}, [[list]] {len(entries)}), more than the "
+            f"limit of {max_settings} (--max-settings)",
+        )
+    for key, values in grid.items():
+        for v in values:  # each value on its own: the error names the key and the value
+            _checked_config(path, base, {key: v}, f"[grid] {key}")
     listed = []
     for i, e in enumerate(entries, 1):
         flat = _flatten(path, f"list {i}", e)
@@ -711,11 +740,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
              "(slower)",
     )
     parser.add_argument("--dry-run", action="store_true", help="check the sweep file and print the plan only")
+    parser.add_argument(
+        "--max-settings", type=int, default=MAX_SETTINGS,
+        help=f"refuse a sweep of more settings than this (default {MAX_SETTINGS}), also under --dry-run",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the command; returns the exit status."""
-    spec = load_sweep(args.sweep)  # validated before any work starts
+    if args.max_settings < 1:
+        raise TorchtrackError(None, f"--max-settings must be at least 1, got {args.max_settings}")
+    spec = load_sweep(args.sweep, max_settings=args.max_settings)  # validated before any work starts
     if args.max_batch is not None and args.max_batch < 1:
         raise TorchtrackError(None, f"--max-batch must be at least 1, got {args.max_batch}")
     if args.dry_run:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from torchtrack._files import atomic_target
+from torchtrack._files import atomic_target, read_csv, short_repr
 from torchtrack.errors import TorchtrackError
 
 __all__ = [
@@ -519,31 +519,33 @@ def write_results(
 # ----------------------------------------------------------------------------------------
 # readers
 # ----------------------------------------------------------------------------------------
-def _rows(path: Path, error) -> tuple[list[str], list[tuple[int, list[str]]]]:
-    if not path.is_file():
-        raise error(path, "missing file" if not path.exists() else "not a file")
-    try:
-        with open(path, encoding="utf-8", newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader, None)
-            rows = [(reader.line_num, r) for r in reader if r and any(c.strip() for c in r)]
-    except UnicodeDecodeError:
-        raise error(path, "not UTF-8 text") from None
-    except csv.Error as exc:
-        raise error(path, f"malformed CSV ({exc})") from None
-    if header is None:
-        raise error(path, "empty file (no header)")
-    header = [h.strip() for h in header]
-    if header and header[0].startswith("\ufeff"):
-        header[0] = header[0][1:]
+def _rows(path: Path, error, max_frame: int | None = None) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """Header and non-blank rows of a bounded CSV file (:func:`torchtrack._files.read_csv`).
+
+    With ``max_frame``, reading stops at the first row whose first field is a frame number beyond
+    it, so a file far longer than its session is refused before it is held in memory.
+    """
+    header, it = read_csv(path, error)
+    rows = []
+    for line, r in it:
+        if max_frame is not None:
+            try:
+                fr = int(r[0].strip()) if len(r[0]) < 20 else None
+            except ValueError:
+                fr = None
+            if fr is not None and fr > max_frame:
+                raise error(path, f"line {line}: frame {fr} is beyond the session's last frame {max_frame}")
+        rows.append((line, r))
     return header, rows
 
 
 def _parse_frame(path, line, s, error) -> int:
     try:
-        v = int(s.strip())
+        v = int(s.strip()) if len(s) < 20 else None
     except ValueError:
-        raise error(path, f"line {line}: frame {s!r} is not a whole number") from None
+        v = None
+    if v is None:
+        raise error(path, f"line {line}: frame {short_repr(s, 24)} is not a whole number")
     if v < 0:
         raise error(path, f"line {line}: negative frame {v}")
     return v
@@ -555,9 +557,9 @@ def _parse_floats(path, line, cells, cols, error) -> list[float]:
         try:
             v = float(s)
         except ValueError:
-            raise error(path, f"line {line}: {col} = {s!r} is not a number") from None
+            raise error(path, f"line {line}: {col} = {short_repr(s, 24)} is not a number") from None
         if not math.isfinite(v):
-            raise error(path, f"line {line}: {col} = {s!r} is not finite")
+            raise error(path, f"line {line}: {col} = {short_repr(s, 24)} is not finite")
         out.append(v)
     return out
 
@@ -573,27 +575,31 @@ def _check_order(path, frames: np.ndarray, times: np.ndarray, lines: list[int], 
         raise error(path, f"line {lines[i]}: time_s {times[i]!r} does not increase (frame {frames[i]})")
 
 
-def read_joints_csv(path: str | os.PathLike, *, error: type[TorchtrackError] = TorchtrackError) -> JointTable:
+def read_joints_csv(
+    path: str | os.PathLike, *, error: type[TorchtrackError] = TorchtrackError, max_frame: int | None = None
+) -> JointTable:
     """Read and validate a ``joints.csv``.
 
     Args:
         path: the file.
         error: error class raised (a :class:`TorchtrackError` subclass).
+        max_frame: the highest frame number allowed (a session's last frame), or ``None``.
 
     Raises:
         TorchtrackError: wrong header, a malformed or non-finite number, frames or times
             not strictly increasing, no rows.
     """
     path = Path(path)
-    header, rows = _rows(path, error)
+    header, rows = _rows(path, error, max_frame)
     if tuple(header[:2]) != JOINT_COLUMNS:
-        raise error(path, f"header must start with frame,time_s, got {','.join(header[:2])!r}")
+        raise error(path, f"header must start with frame,time_s, got {short_repr(','.join(header[:2]), 40)}")
     names = tuple(header[2:])
     if any(not n for n in names):
         raise error(path, "empty joint name in the header")
-    dup = sorted({n for n in names if names.count(n) > 1})
+    seen: set[str] = set()
+    dup = sorted({n for n in names if n in seen or seen.add(n)})
     if dup:
-        raise error(path, f"joint column {dup[0]!r} appears twice in the header")
+        raise error(path, f"joint column {short_repr(dup[0], 40)} appears twice in the header")
     if not rows:
         raise error(path, "no data rows")
     frames, times, q, lines = [], [], [], []
@@ -612,7 +618,9 @@ def read_joints_csv(path: str | os.PathLike, *, error: type[TorchtrackError] = T
     return JointTable(f, t, names, np.asarray(q, dtype=np.float64).reshape(len(rows), len(names)))
 
 
-def read_links_csv(path: str | os.PathLike, *, error: type[TorchtrackError] = TorchtrackError) -> LinkTable:
+def read_links_csv(
+    path: str | os.PathLike, *, error: type[TorchtrackError] = TorchtrackError, max_frame: int | None = None
+) -> LinkTable:
     """Read and validate a ``links.csv`` (long format) into ``(T, L)`` arrays.
 
     Every frame must list every link exactly once, with one time stamp; quaternions must
@@ -623,9 +631,9 @@ def read_links_csv(path: str | os.PathLike, *, error: type[TorchtrackError] = To
             repeated in a frame, inconsistent times, non-unit quaternions, no rows.
     """
     path = Path(path)
-    header, rows = _rows(path, error)
+    header, rows = _rows(path, error, max_frame)
     if tuple(header) != LINK_COLUMNS:
-        raise error(path, f"header must be {','.join(LINK_COLUMNS)}, got {','.join(header)!r}")
+        raise error(path, f"header must be {','.join(LINK_COLUMNS)}, got {short_repr(','.join(header), 80)}")
     if not rows:
         raise error(path, "no data rows")
     link_index: dict[str, int] = {}
@@ -662,14 +670,14 @@ def read_links_csv(path: str | os.PathLike, *, error: type[TorchtrackError] = To
                 path, f"line {line}: time_s {vals[0]!r} differs from {times[i]!r} earlier in frame {fr}"
             )
         if j in cells[i]:
-            raise error(path, f"line {line}: link {link!r} appears twice in frame {fr}")
+            raise error(path, f"line {line}: link {short_repr(link, 40)} appears twice in frame {fr}")
         cells[i][j] = vals[1:]
     names = tuple(link_index)
     L = len(names)
     for i, c in enumerate(cells):
         if len(c) != L:
             missing = next(n for k, n in enumerate(names) if k not in c)
-            raise error(path, f"frame {frames[i]} lacks link {missing!r}")
+            raise error(path, f"frame {frames[i]} lacks link {short_repr(missing, 40)}")
     data = np.asarray([[c[j] for j in range(L)] for c in cells], dtype=np.float64)  # (T, L, 7)
     f = np.asarray(frames, dtype=np.int64)
     t = np.asarray(times, dtype=np.float64)

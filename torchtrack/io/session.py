@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from torchtrack._files import is_inside, read_toml
+from torchtrack._files import confined, is_inside, read_toml, short_repr
 from torchtrack.errors import SessionError
 from torchtrack.io.frames import FrameError, VideoReader, png_size, read_mask_png, read_png, write_png
 from torchtrack.io.results import (
@@ -47,6 +47,18 @@ __all__ = ["Session", "SessionWriter", "open_session", "describe_session", "fram
 
 _FRAME_RE = re.compile(r"^(0\d{5}|[1-9]\d{5,})\.png$")  # 000000.png ... 999999.png, 1000000.png ...
 _BAD_NAME_RE = re.compile(r"[/\\\x00]")
+
+#: Most frames per camera: about 18 hours at 30 frames/s. The tracker keeps a record per frame.
+MAX_FRAMES = 2_000_000
+#: Longest camera name, in bytes of its file name: ``<name>.mp4`` and ``<name>.png`` must fit the
+#: 255 bytes of a file name on common file systems.
+MAX_CAMERA_NAME_BYTES = 200
+#: Largest distance of the model's root from the world origin, metres.
+MAX_ROOT_DISTANCE_M = 1000.0
+#: Largest magnitude of a root angle, radians (any orientation is within 2 pi).
+MAX_ROOT_ANGLE_RAD = 100.0
+#: Largest magnitude of an initial joint value (radians, or metres for a prismatic joint).
+MAX_INITIAL_VALUE = 100.0
 
 
 def frame_name(k: int) -> str:
@@ -99,9 +111,13 @@ class _VideoFrames:
     missing: tuple[int, ...] = ()
 
 
-def _list_frames(folder: Path) -> dict[int, Path]:
-    """Frame number -> file for a folder of ``NNNNNN.png``; anything else (but hidden files) is an error."""
+def _list_frames(folder: Path, real_root: Path) -> dict[int, Path]:
+    """Frame number -> file for a folder of ``NNNNNN.png``; anything else (but hidden files) is an error.
+
+    The folder and every linked entry must resolve inside ``real_root``, the session folder.
+    """
     found: dict[int, Path] = {}
+    confined(folder, real_root, SessionError)
     try:
         entries = list(os.scandir(folder))
     except OSError as exc:
@@ -115,12 +131,19 @@ def _list_frames(folder: Path) -> dict[int, Path]:
                 Path(entry.path),
                 "unexpected entry in a frame folder (frames are files 000000.png, 000001.png, ...)",
             )
+        if entry.is_symlink():
+            confined(entry.path, real_root, SessionError)
         found[int(m.group(1))] = Path(entry.path)
     return found
 
 
 def _check_numbering(folder: Path, found: dict[int, Path], what: str) -> int:
-    """Highest frame number + 1, after checking that numbering starts at 000000."""
+    """Highest frame number + 1, after checking the numbering against the number of files.
+
+    Numbering starts at 000000; at most half of the frames up to the highest number may be
+    missing, and there are at most :data:`MAX_FRAMES`: a stray ``99999999.png`` is refused here,
+    before anything is allocated per frame.
+    """
     if not found:
         raise SessionError(folder, f"no {what} (expected 000000.png, 000001.png, ...)")
     first = min(found)
@@ -128,7 +151,16 @@ def _check_numbering(folder: Path, found: dict[int, Path], what: str) -> int:
         raise SessionError(
             found[first], f"{what} must be numbered from 000000.png, but the first is {frame_name(first)}"
         )
-    return max(found) + 1
+    last = max(found)
+    if last + 1 > MAX_FRAMES:
+        raise SessionError(found[last], f"frame number {last} exceeds the limit of {MAX_FRAMES} frames per camera")
+    if last + 1 > 2 * len(found):
+        raise SessionError(
+            found[last],
+            f"frame number {last} but only {len(found)} {what} files: more than half of the frames "
+            f"0..{last} would be missing (a stray file?)",
+        )
+    return last + 1
 
 
 def _check_size(path: Path, size: tuple[int, int], cam: str) -> None:
@@ -294,11 +326,17 @@ class Session:
         folder = self.root / "ground_truth"
         if not folder.is_dir():
             return None
+        real_root = Path(os.path.realpath(self.root))
+        confined(folder, real_root, SessionError)
         jp, lp = folder / "joints.csv", folder / "links.csv"
         if not jp.exists() and not lp.exists():
             raise SessionError(folder, "holds neither joints.csv nor links.csv")
-        joints = read_joints_csv(jp, error=SessionError) if jp.exists() else None
-        links = read_links_csv(lp, error=SessionError) if lp.exists() else None
+        for p in (jp, lp):
+            if p.exists() or p.is_symlink():
+                confined(p, real_root, SessionError)
+        last = self.n_frames - 1
+        joints = read_joints_csv(jp, error=SessionError, max_frame=last) if jp.exists() else None
+        links = read_links_csv(lp, error=SessionError, max_frame=last) if lp.exists() else None
         for path, table in ((jp, joints), (lp, links)):
             if table is not None and table.frames[-1] >= self.n_frames:
                 raise SessionError(
@@ -333,12 +371,14 @@ def _table(path: Path, doc: dict, key: str, required_key: str | None) -> dict:
     return t
 
 
-def _vector3(path: Path, table: dict, section: str, key: str) -> tuple[float, float, float]:
+def _vector3(path: Path, table: dict, section: str, key: str, bound: float, unit: str) -> tuple[float, float, float]:
     v = table.get(key, [0.0, 0.0, 0.0])
     if not isinstance(v, list) or len(v) != 3 or not all(_is_number(x) for x in v):
-        raise SessionError(path, f"[{section}] {key} must be a list of 3 numbers, got {v!r}")
+        raise SessionError(path, f"[{section}] {key} must be a list of 3 numbers, got {short_repr(v)}")
     if not all(math.isfinite(x) for x in v):
-        raise SessionError(path, f"[{section}] {key} must be finite, got {v!r}")
+        raise SessionError(path, f"[{section}] {key} must be finite, got {short_repr(v)}")
+    if not all(abs(x) <= bound for x in v):
+        raise SessionError(path, f"[{section}] {key} must lie within +-{bound:g} {unit}, got {short_repr(v)}")
     return tuple(float(x) for x in v)
 
 
@@ -380,32 +420,39 @@ def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False)
 
     # -- session.toml ------------------------------------------------------------------
     toml_path = root / "session.toml"
+    if toml_path.is_symlink():
+        confined(toml_path, real_root, SessionError)
     doc = _load_toml(toml_path)
     sess = _table(toml_path, doc, "session", "fps")
     if "fps" not in sess:
         raise SessionError(toml_path, "missing required key [session] fps")
     fps = sess["fps"]
     if not _is_number(fps):
-        raise SessionError(toml_path, f"[session] fps must be a number, got {fps!r}")
+        raise SessionError(toml_path, f"[session] fps must be a number, got {short_repr(fps)}")
     if not math.isfinite(fps) or fps <= 0:
         raise SessionError(toml_path, f"[session] fps must be finite and positive, got {fps!r}")
     name = sess.get("name", root.name)
     if not isinstance(name, str):
-        raise SessionError(toml_path, f"[session] name must be a string, got {name!r}")
+        raise SessionError(toml_path, f"[session] name must be a string, got {short_repr(name)}")
     model = _table(toml_path, doc, "model", "urdf")
     if "urdf" not in model:
         raise SessionError(toml_path, "missing required key [model] urdf")
     urdf_rel = model["urdf"]
     if not isinstance(urdf_rel, str) or not urdf_rel.strip():
-        raise SessionError(toml_path, f"[model] urdf must be a path (a string), got {urdf_rel!r}")
-    root_xyz = _vector3(toml_path, model, "model", "root_xyz")
-    root_rpy = _vector3(toml_path, model, "model", "root_rpy")
+        raise SessionError(toml_path, f"[model] urdf must be a path (a string), got {short_repr(urdf_rel)}")
+    root_xyz = _vector3(toml_path, model, "model", "root_xyz", MAX_ROOT_DISTANCE_M, "m")
+    root_rpy = _vector3(toml_path, model, "model", "root_rpy", MAX_ROOT_ANGLE_RAD, "rad")
     initial_raw = _table(toml_path, doc, "initial", None)
     for key, value in initial_raw.items():
         if not _is_number(value):
-            raise SessionError(toml_path, f"[initial] {key} must be a number, got {value!r}")
+            raise SessionError(toml_path, f"[initial] {key} must be a number, got {short_repr(value)}")
         if not math.isfinite(value):
             raise SessionError(toml_path, f"[initial] {key} must be finite, got {value!r}")
+        if abs(value) > MAX_INITIAL_VALUE:
+            raise SessionError(
+                toml_path,
+                f"[initial] {key} must lie within +-{MAX_INITIAL_VALUE:g} (rad or m), got {short_repr(value)}",
+            )
     extra: dict[str, Any] = {k: v for k, v in doc.items() if k not in ("session", "model", "initial")}
     for section, table, known in (
         ("session", sess, ("name", "fps")),
@@ -419,13 +466,20 @@ def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False)
     calib_path = root / "calibration.toml"
     if not calib_path.is_file():
         raise SessionError(calib_path, "missing file" if not calib_path.exists() else "not a file")
+    confined(calib_path, real_root, SessionError)
     cameras = load_calibration(calib_path)  # CalibrationError as is
     names = tuple(cameras.names)
     if not names:
         raise SessionError(calib_path, "no cameras")
     for cam in names:
         if not cam or cam != cam.strip() or cam in (".", "..") or _BAD_NAME_RE.search(cam):
-            raise SessionError(calib_path, f"camera name {cam!r} cannot name a folder")
+            raise SessionError(calib_path, f"camera name {short_repr(cam)} cannot name a folder")
+        if len(os.fsencode(cam)) > MAX_CAMERA_NAME_BYTES:
+            raise SessionError(
+                calib_path,
+                f"camera name {short_repr(cam, 30)} is {len(os.fsencode(cam))} bytes long; "
+                f"a camera name, which names its files, has at most {MAX_CAMERA_NAME_BYTES}",
+            )
     sizes = [(int(w), int(h)) for w, h in cameras.sizes.tolist()]
 
     # -- model -------------------------------------------------------------------------
@@ -461,20 +515,26 @@ def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False)
     for cam, size in zip(names, sizes):
         folder, video = root / "frames" / cam, root / "videos" / f"{cam}.mp4"
         if folder.is_dir():
-            found = _list_frames(folder)
+            found = _list_frames(folder, real_root)
             n = _check_numbering(folder, found, "frames")
             _check_size(found[0], size, cam)
             sources.append(_FolderFrames(folder, frozenset(found), n, size))
         elif video.exists():
+            confined(video, real_root, SessionError)
             try:
                 reader = VideoReader(video, size=size)
             except FrameError as exc:
                 raise SessionError(exc.path, exc.problem) from None
+            if reader.n_frames > MAX_FRAMES:
+                raise SessionError(
+                    video, f"the video claims {reader.n_frames} frames, beyond the limit of {MAX_FRAMES}"
+                )
             sources.append(_VideoFrames(reader))
         else:
             raise SessionError(folder, f"missing camera folder for camera {cam!r} (and no videos/{cam}.mp4)")
         bg = root / "background" / f"{cam}.png"
         if bg.exists():
+            confined(bg, real_root, SessionError)
             _check_size(bg, size, cam)
             backgrounds.append(bg)
         elif not has_masks:
@@ -503,7 +563,7 @@ def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False)
                 raise SessionError(
                     folder, f"missing mask folder of camera {cam!r} (masks/ must hold every camera)"
                 )
-            found = _list_frames(folder)
+            found = _list_frames(folder, real_root)
             n = _check_numbering(folder, found, "masks")
             if n > n_frames:
                 raise SessionError(found[n - 1], f"mask beyond the last frame {frame_name(n_frames - 1)}")
