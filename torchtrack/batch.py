@@ -367,6 +367,9 @@ def _worker_init(threads: int, parent: int) -> None:
 
     torch.set_num_threads(threads)
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="watch-parent").start()
+    from torchtrack.limits import apply_from
+
+    apply_from(None)  # --max-memory, passed on in the environment: each worker on its own
 
 
 def _ray_track_group(members: list[tuple[str, str, str]], options: BatchOptions) -> list[tuple[str, str | None]]:

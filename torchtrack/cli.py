@@ -8,6 +8,7 @@ status 2, without a traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -202,8 +203,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from torchtrack import limits
 
+    env, limited = os.environ.get(limits.ENV_VAR), False
     try:
-        limits.apply_from(getattr(args, "max_memory", None))
+        limited = limits.apply_from(getattr(args, "max_memory", None))
         return int(args.func(args) or 0)
     except TorchtrackError as exc:
         print(f"torchtrack: error: {exc}", file=sys.stderr)
@@ -217,6 +219,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("torchtrack: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if limited:  # main() called in-process: the next call starts unlimited, as a new process would
+            limits.clear_memory_limit()
+            if env is not None:
+                os.environ[limits.ENV_VAR] = env
 
 
 if __name__ == "__main__":

@@ -1,22 +1,39 @@
 """A memory limit for a command: beyond it the command stops with one clear line, not the system's kill.
 
 ``torchtrack track --max-memory 8G`` (and ``batch``), or ``TORCHTRACK_MAX_MEMORY=8G`` for any
-command, sets the process's data limit (``RLIMIT_DATA``: heap and private memory maps, what numpy
-and torch allocate on the CPU). The limit is inherited by ``batch``'s worker processes. An
-allocation beyond it fails at once; the command turns that failure into one error line and exit
-status 2, and the result files, written atomically, are never left half-written. GPU memory is
-not covered.
+command, bounds the resident memory of the process (of each of ``batch``'s worker processes, which
+inherit the limit). A watchdog thread samples the resident set every few milliseconds; past the
+limit it raises :class:`MemoryLimitExceeded` in the main thread, at its next Python step, so the
+command unwinds, removes what the failed run wrote, and prints one error line (exit status 2; in
+``batch`` the session is recorded as failed and the others go on). Should memory still grow far
+past the limit (the main thread stuck in one long native call), the process prints the same line
+and exits with status 2 at once. GPU memory is not covered.
+
+An address-space limit (``RLIMIT_AS`` / ``RLIMIT_DATA``) is not used: the BLAS libraries allocate
+per-thread buffers lazily and abort or spin when such an allocation fails.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import signal
+import threading
+import time
 
 from torchtrack.errors import TorchtrackError
 
 __all__ = [
-    "ENV_VAR", "parse_size", "format_size", "set_memory_limit", "memory_limit", "apply_from", "memory_error_message"
+    "ENV_VAR",
+    "MemoryLimitExceeded",
+    "parse_size",
+    "format_size",
+    "resident_bytes",
+    "set_memory_limit",
+    "clear_memory_limit",
+    "memory_limit",
+    "apply_from",
+    "memory_error_message",
 ]
 
 #: Environment variable giving the memory limit when no ``--max-memory`` is given.
@@ -25,8 +42,14 @@ ENV_VAR = "TORCHTRACK_MAX_MEMORY"
 _UNITS = {"": 1, "b": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
 _SIZE_RE = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*([kmgt]?)(?:i?b)?\s*$", re.IGNORECASE)
 _MIN_HEADROOM = 64 << 20  # beyond what the process holds when the limit is set
+_PERIOD_S = 0.005  # the watchdog's sampling period
 
 _limit: int | None = None
+_watchdog: threading.Thread | None = None
+
+
+class MemoryLimitExceeded(MemoryError):
+    """The process's resident memory went past the limit set by :func:`set_memory_limit`."""
 
 
 def parse_size(text: str, where: str = "--max-memory") -> int:
@@ -52,46 +75,80 @@ def format_size(n: int) -> str:
     return f"{n} B"
 
 
-def _data_in_use() -> int | None:
+def resident_bytes() -> int | None:
+    """The process's resident memory in bytes (``/proc/self/statm``), or ``None`` where it cannot be read."""
     try:
-        with open("/proc/self/status", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("VmData:"):
-                    return int(line.split()[1]) * 1024
+        with open("/proc/self/statm", "rb") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
-        pass
-    return None
+        return None
+
+
+def _message(limit: int) -> str:
+    return (
+        f"out of memory: the command needs more than its limit of {format_size(limit)} "
+        f"(--max-memory or {ENV_VAR}); stopped, nothing half-written"
+    )
+
+
+def _on_signal(signum, frame) -> None:
+    if _limit is not None:
+        raise MemoryLimitExceeded(_message(_limit))
+
+
+def _watch(sig: int) -> None:
+    signalled = False
+    while True:
+        time.sleep(_PERIOD_S)
+        limit, rss = _limit, resident_bytes()
+        if limit is None or rss is None:
+            continue
+        if rss > limit + max(limit // 2, 256 << 20):  # the main thread did not unwind: stop now
+            os.write(2, f"torchtrack: error: {_message(limit)}\n".encode())
+            os._exit(2)
+        if rss > limit and not signalled:
+            signalled = True
+            signal.pthread_kill(threading.main_thread().ident, sig)
+        elif rss < limit * 0.9:
+            signalled = False
 
 
 def set_memory_limit(nbytes: int, where: str = "--max-memory") -> None:
-    """Limit the process's data memory to ``nbytes`` (``RLIMIT_DATA``), for it and the processes it starts.
+    """Stop this process with :class:`MemoryLimitExceeded` when its resident memory passes ``nbytes``.
+
+    Must be called from the main thread. The limit is also put in :data:`ENV_VAR`, so the processes
+    this one starts apply it too (each on its own).
 
     Raises:
-        TorchtrackError: the platform has no such limit, the limit is below what the process already
-            uses (plus 64 MiB to start), or above the hard limit set for this process.
+        TorchtrackError: the platform cannot report resident memory, or the limit is below what the
+            process already holds plus 64 MiB.
     """
-    global _limit
-    try:
-        import resource
-    except ImportError:
-        raise TorchtrackError(None, f"{where} needs a POSIX system (no resource limits here)") from None
-    used = _data_in_use()
-    if used is not None and nbytes < used + _MIN_HEADROOM:
+    global _limit, _watchdog
+    used = resident_bytes()
+    if used is None or not hasattr(signal, "pthread_kill"):
+        raise TorchtrackError(None, f"{where} needs Linux (/proc/self/statm), not available here")
+    if nbytes < used + _MIN_HEADROOM:
         raise TorchtrackError(
             None,
             f"{where} {format_size(nbytes)} is below what torchtrack needs to start "
             f"({format_size(used + _MIN_HEADROOM)})",
         )
-    soft, hard = resource.getrlimit(resource.RLIMIT_DATA)
-    if hard != resource.RLIM_INFINITY and nbytes > hard:
-        raise TorchtrackError(
-            None, f"{where} {format_size(nbytes)} is above this process's hard limit {format_size(hard)}"
-        )
-    try:
-        resource.setrlimit(resource.RLIMIT_DATA, (nbytes, hard))
-    except (ValueError, OSError) as exc:
-        raise TorchtrackError(None, f"cannot set {where} to {format_size(nbytes)}: {exc}") from None
-    _limit = nbytes
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("set_memory_limit must be called from the main thread")
+    sig = signal.SIGUSR2
+    signal.signal(sig, _on_signal)
+    _limit = int(nbytes)
+    os.environ[ENV_VAR] = str(_limit)
+    if _watchdog is None or not _watchdog.is_alive():
+        _watchdog = threading.Thread(target=_watch, args=(sig,), daemon=True, name="memory-limit")
+        _watchdog.start()
+
+
+def clear_memory_limit() -> None:
+    """Lift the limit set by :func:`set_memory_limit` (the watchdog idles) and remove :data:`ENV_VAR`."""
+    global _limit
+    _limit = None
+    os.environ.pop(ENV_VAR, None)
 
 
 def memory_limit() -> int | None:
@@ -99,12 +156,19 @@ def memory_limit() -> int | None:
     return _limit
 
 
-def apply_from(value: str | None) -> None:
-    """Set the limit from a ``--max-memory`` value, else from :data:`ENV_VAR`; neither: no limit."""
+def apply_from(value: str | None) -> bool:
+    """Set the limit from a ``--max-memory`` value, else from :data:`ENV_VAR`; neither: no limit.
+
+    Returns:
+        Whether a limit was set.
+    """
     if value is not None:
         set_memory_limit(parse_size(value))
     elif os.environ.get(ENV_VAR, "").strip():
         set_memory_limit(parse_size(os.environ[ENV_VAR], ENV_VAR), ENV_VAR)
+    else:
+        return False
+    return True
 
 
 def memory_error_message(exc: BaseException) -> str | None:
@@ -123,8 +187,5 @@ def memory_error_message(exc: BaseException) -> str | None:
         except TorchtrackError:
             limit = None
     if limit is not None:
-        return (
-            f"out of memory: the command needs more than its limit of {format_size(limit)} "
-            f"(--max-memory or {ENV_VAR}); stopped, nothing half-written"
-        )
+        return _message(limit)
     return "out of memory: an allocation failed; stopped, nothing half-written"

@@ -93,6 +93,15 @@ def _check_name(name) -> None:
         raise _Bad(f"key 'name' {name!r} cannot name a folder (no path separators, no surrounding spaces)")
 
 
+# physical ranges of a camera: anything beyond is a corrupt or hostile file
+_MAX_SIDE_PX = 65536
+_MAX_PIXELS = 1 << 26  # the image decoder's limit (torchtrack.io.frames.MAX_PIXELS)
+_MAX_MATRIX_PX = 1e7
+_MAX_DISTORTION = 1e4
+_MAX_TRANSLATION_M = 1e4
+_MAX_ROTATION = 1e3
+
+
 def _parse_camera(table: dict) -> dict:
     missing = [k for k in _REQUIRED if k not in table]
     if missing:
@@ -106,8 +115,8 @@ def _parse_camera(table: dict) -> dict:
         raise _Bad(f"key 'size' must be positive, got {size.tolist()}")
     if (size != np.round(size)).any():
         raise _Bad(f"key 'size' must be whole pixels, got {size.tolist()}")
-    if (size > 2**31 - 1).any():
-        raise _Bad(f"key 'size' is implausibly large: {size.tolist()}")
+    if (size > _MAX_SIDE_PX).any() or size[0] * size[1] > _MAX_PIXELS:
+        raise _Bad(f"key 'size' is implausibly large: {size.tolist()} (at most {_MAX_PIXELS} pixels)")
 
     K = _numeric_array(table["matrix"], "matrix")
     if K.shape != (3, 3):
@@ -116,6 +125,8 @@ def _parse_camera(table: dict) -> dict:
         raise _Bad(f"key 'matrix' must have positive focal lengths, got fx={K[0, 0]!r} fy={K[1, 1]!r}")
     if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
         raise _Bad("key 'matrix' must be [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]")
+    if np.abs(K).max() > _MAX_MATRIX_PX:
+        raise _Bad(f"key 'matrix' has an entry beyond +-{_MAX_MATRIX_PX:g} pixels")
 
     dist = _vector(table["distortions"], "distortions", (4, 5, 8, 12, 14), "4 or 5 OpenCV coefficients")
     if (dist[5:] != 0).any():
@@ -123,6 +134,8 @@ def _parse_camera(table: dict) -> dict:
             "key 'distortions' has non-zero rational/prism/tilt terms beyond k1 k2 p1 p2 k3 (not supported)"
         )
     dist = np.concatenate([dist[:5], np.zeros(max(0, 5 - len(dist)))])
+    if np.abs(dist).max() > _MAX_DISTORTION:
+        raise _Bad(f"key 'distortions' has a coefficient beyond +-{_MAX_DISTORTION:g}")
 
     rot = _numeric_array(table["rotation"], "rotation")
     if rot.shape == (3, 3):
@@ -133,6 +146,10 @@ def _parse_camera(table: dict) -> dict:
         rvec = _vector(table["rotation"], "rotation", (3,), "a Rodrigues vector of 3 values or a 3x3 matrix")
 
     tvec = _vector(table["translation"], "translation", (3,), "3 values")
+    if np.abs(tvec).max() > _MAX_TRANSLATION_M:
+        raise _Bad(f"key 'translation' has a value beyond +-{_MAX_TRANSLATION_M:g} m: {tvec.tolist()}")
+    if np.abs(rvec).max() > _MAX_ROTATION:
+        raise _Bad(f"key 'rotation' has a value beyond +-{_MAX_ROTATION:g} rad")
 
     fisheye = table.get("fisheye", False)
     if not isinstance(fisheye, bool):

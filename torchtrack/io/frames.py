@@ -136,7 +136,7 @@ def _decode(path: Path, size: tuple[int, int] | None) -> tuple[np.ndarray, float
                 if mode == "I" and (a.min(initial=0) < 0 or a.max(initial=0) > 65535):
                     raise FrameError(path, "32-bit integer PNG values outside 0..65535")
                 return a.astype(np.uint16), 65535.0
-        except FrameError:
+        except (FrameError, MemoryError):  # out of memory is not a corrupt frame
             raise
         except Exception as exc:
             raise FrameError(path, f"corrupt or truncated PNG ({type(exc).__name__}: {exc})") from None
@@ -426,7 +426,7 @@ class VideoReader:
                 if idx == k:
                     img = self._to_float(frame)
                     break
-        except (FrameError, IndexError):
+        except (FrameError, IndexError, MemoryError):
             raise
         except Exception as exc:
             self.close()

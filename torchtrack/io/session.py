@@ -48,6 +48,8 @@ __all__ = ["Session", "SessionWriter", "open_session", "describe_session", "fram
 _FRAME_RE = re.compile(r"^(0\d{5}|[1-9]\d{5,})\.png$")  # 000000.png ... 999999.png, 1000000.png ...
 _BAD_NAME_RE = re.compile(r"[/\\\x00]")
 
+#: Frame rates accepted, frames per second.
+MIN_FPS, MAX_FPS = 0.01, 100_000.0
 #: Most frames per camera: about 18 hours at 30 frames/s. The tracker keeps a record per frame.
 MAX_FRAMES = 2_000_000
 #: Longest camera name, in bytes of its file name: ``<name>.mp4`` and ``<name>.png`` must fit the
@@ -431,6 +433,8 @@ def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False)
         raise SessionError(toml_path, f"[session] fps must be a number, got {short_repr(fps)}")
     if not math.isfinite(fps) or fps <= 0:
         raise SessionError(toml_path, f"[session] fps must be finite and positive, got {fps!r}")
+    if not MIN_FPS <= fps <= MAX_FPS:
+        raise SessionError(toml_path, f"[session] fps must lie within {MIN_FPS:g}..{MAX_FPS:g}, got {fps!r}")
     name = sess.get("name", root.name)
     if not isinstance(name, str):
         raise SessionError(toml_path, f"[session] name must be a string, got {short_repr(name)}")

@@ -26,7 +26,7 @@ import defusedxml
 import defusedxml.ElementTree as SafeET
 import numpy as np
 
-from torchtrack._files import is_inside
+from torchtrack._files import is_inside, short_repr
 from torchtrack.errors import ModelError
 
 __all__ = [
@@ -44,6 +44,11 @@ __all__ = [
     "rpy_matrix",
     "origin_matrix",
 ]
+
+#: Largest length, offset or mesh scale in a URDF (metres): a subject fits in a few metres.
+MAX_LENGTH_M = 1000.0
+#: Largest magnitude of an origin's roll, pitch or yaw (radians).
+MAX_ANGLE_RAD = 1000.0
 
 #: Joint types the model supports (``continuous`` is a revolute joint without limits).
 JOINT_TYPES: tuple[str, ...] = ("revolute", "continuous", "prismatic", "fixed")
@@ -224,24 +229,28 @@ class _Reader:
         return ModelError(self.path, problem)
 
     # -- numbers ---------------------------------------------------------------------
-    def floats(self, text: str | None, n: int, what: str, default: tuple[float, ...] | None = None):
+    def floats(
+        self, text: str | None, n: int, what: str, default: tuple[float, ...] | None = None, bound: float | None = None
+    ):
         if text is None:
             if default is None:
                 raise self.fail(f"{what} is missing")
             return default
         parts = text.split()
         if len(parts) != n:
-            raise self.fail(f"{what} must have {n} number(s), got {text!r}")
+            raise self.fail(f"{what} must have {n} number(s), got {short_repr(text)}")
         try:
             values = tuple(float(p) for p in parts)
         except ValueError:
-            raise self.fail(f"{what} is not a number: {text!r}") from None
+            raise self.fail(f"{what} is not a number: {short_repr(text)}") from None
         if not all(math.isfinite(v) for v in values):
-            raise self.fail(f"{what} is not finite: {text!r}")
+            raise self.fail(f"{what} is not finite: {short_repr(text)}")
+        if bound is not None and not all(abs(v) <= bound for v in values):
+            raise self.fail(f"{what} must lie within +-{bound:g}, got {short_repr(text)}")
         return values
 
     def positive(self, elem: Element, attr: str, what: str) -> float:
-        (value,) = self.floats(elem.get(attr), 1, f"{what} {attr}")
+        (value,) = self.floats(elem.get(attr), 1, f"{what} {attr}", bound=MAX_LENGTH_M)
         if value <= 0.0:
             raise self.fail(f"{what} {attr} must be positive, got {value}")
         return value
@@ -250,8 +259,8 @@ class _Reader:
         elem = parent.find("origin")
         if elem is None:
             return UrdfOrigin()
-        xyz = self.floats(elem.get("xyz"), 3, f"{what} origin xyz", (0.0, 0.0, 0.0))
-        rpy = self.floats(elem.get("rpy"), 3, f"{what} origin rpy", (0.0, 0.0, 0.0))
+        xyz = self.floats(elem.get("xyz"), 3, f"{what} origin xyz", (0.0, 0.0, 0.0), MAX_LENGTH_M)
+        rpy = self.floats(elem.get("rpy"), 3, f"{what} origin rpy", (0.0, 0.0, 0.0), MAX_ANGLE_RAD)
         return UrdfOrigin(xyz, rpy)
 
     # -- meshes ----------------------------------------------------------------------
@@ -297,15 +306,15 @@ class _Reader:
                 raise self.fail(f"{what} mesh has no filename")
             scale_text = shape.get("scale")
             if scale_text is not None and len(scale_text.split()) == 1:
-                (s,) = self.floats(scale_text, 1, f"{what} mesh scale")
+                (s,) = self.floats(scale_text, 1, f"{what} mesh scale", bound=MAX_LENGTH_M)
                 scale = (s, s, s)
             else:
-                scale = self.floats(scale_text, 3, f"{what} mesh scale", (1.0, 1.0, 1.0))
+                scale = self.floats(scale_text, 3, f"{what} mesh scale", (1.0, 1.0, 1.0), MAX_LENGTH_M)
             if any(s == 0.0 for s in scale):
                 raise self.fail(f"{what} mesh scale must not be zero, got {scale_text!r}")
             return MeshGeometry(self.mesh_path(filename, what), filename, scale)
         if shape.tag == "box":
-            size = self.floats(shape.get("size"), 3, f"{what} box size")
+            size = self.floats(shape.get("size"), 3, f"{what} box size", bound=MAX_LENGTH_M)
             if any(s <= 0.0 for s in size):
                 raise self.fail(f"{what} box size must be positive, got {shape.get('size')!r}")
             return BoxGeometry(size)
@@ -354,7 +363,7 @@ class _Reader:
             raise self.fail(f"{what} connects link {ends['child']!r} to itself")
         axis_elem = elem.find("axis")
         axis = self.floats(
-            None if axis_elem is None else axis_elem.get("xyz"), 3, f"{what} axis", (1.0, 0.0, 0.0)
+            None if axis_elem is None else axis_elem.get("xyz"), 3, f"{what} axis", (1.0, 0.0, 0.0), MAX_LENGTH_M
         )
         norm = math.sqrt(sum(a * a for a in axis))
         if jtype != "fixed" and norm < 1e-9:
