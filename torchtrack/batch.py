@@ -223,6 +223,7 @@ class _Plan:
 def _plan(archive: Path, root: Path, options: BatchOptions, batch_size: int) -> _Plan:
     from torchtrack.io import open_session
     from torchtrack.io.outputs import check_output_folder
+    from torchtrack.io.preflight import check_session
 
     found = find_sessions(archive, exclude=[root])
     if not found:
@@ -250,6 +251,7 @@ def _plan(archive: Path, root: Path, options: BatchOptions, batch_size: int) -> 
         try:
             check_output_folder(out)
             session = open_session(sdir, allow_outside_meshes=allow)
+            check_session(session)  # what track would refuse is invalid here, not failed later
             if options.frames is not None:
                 start, end = options.frames
                 if not (0 <= start < end <= session.n_frames):

@@ -596,6 +596,8 @@ def read_joints_csv(
     names = tuple(header[2:])
     if any(not n for n in names):
         raise error(path, "empty joint name in the header")
+    if not all(n.isprintable() for n in names):
+        raise error(path, "a joint name in the header holds a control character")
     seen: set[str] = set()
     dup = sorted({n for n in names if n in seen or seen.add(n)})
     if dup:
@@ -648,6 +650,8 @@ def read_links_csv(
         link = r[2].strip()
         if not link:
             raise error(path, f"line {line}: empty link name")
+        if not link.isprintable():
+            raise error(path, f"line {line}: link name {short_repr(link, 40)} holds a control character")
         j = link_index.setdefault(link, len(link_index))
         i = frame_pos.get(fr)
         if i is None:
