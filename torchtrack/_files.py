@@ -9,6 +9,7 @@ the recursion limit) into one :class:`~torchtrack.errors.TorchtrackError` line n
 from __future__ import annotations
 
 import csv
+import json
 import os
 import tempfile
 import tomllib
@@ -21,6 +22,7 @@ from torchtrack.errors import TorchtrackError
 __all__ = [
     "read_toml",
     "read_csv",
+    "read_json",
     "is_inside",
     "confined",
     "short_repr",
@@ -46,6 +48,8 @@ MAX_TOML_ARRAY = 100_000
 _MAX_INT = 2**63 - 1
 #: Largest CSV file read (bytes): ground truth and results of about a day at 30 fps.
 MAX_CSV_BYTES = 4 << 30
+#: Largest JSON file read (``run.json``, ``eval.json``; bytes).
+MAX_JSON_BYTES = 512 << 20
 #: Longest CSV field (characters).
 MAX_CSV_FIELD = 4096
 #: Most columns of a CSV file.
@@ -200,6 +204,29 @@ def read_csv(
                     yield reader.line_num, r
 
     return header, rows()
+
+
+def read_json(path: Path, error: type[TorchtrackError] = TorchtrackError):
+    """Parse a JSON file of at most :data:`MAX_JSON_BYTES`; every failure (also nesting past Python's
+    recursion limit) is ``error(path, problem)`` on one line."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(path, "missing file" if not path.exists() else "not a file")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_JSON_BYTES + 1)
+    except OSError as exc:
+        raise error(path, f"cannot read the file ({exc.strerror or exc})") from None
+    if len(data) > MAX_JSON_BYTES:
+        raise error(path, f"file larger than {MAX_JSON_BYTES} bytes")
+    try:
+        return json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise error(path, "not UTF-8 text") from None
+    except RecursionError:
+        raise error(path, "not valid JSON (nested too deep)") from None
+    except ValueError as exc:  # JSONDecodeError, and Python's int-digit limit
+        raise error(path, f"not valid JSON ({short_repr(str(exc), 120)})") from None
 
 
 def is_inside(path: Path, root: Path) -> bool:

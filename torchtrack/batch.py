@@ -147,9 +147,11 @@ def _one_line(exc: BaseException) -> str:
 
 def _read_run(out: Path) -> dict | None:
     """``run.json`` of a finished result folder, or ``None`` when the results are not complete."""
+    from torchtrack._files import read_json
+
     try:
-        info = json.loads((out / "run.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        info = read_json(out / "run.json")
+    except TorchtrackError:
         return None
     if not isinstance(info, dict) or not isinstance(info.get("frames"), list) or "timings" not in info:
         return None

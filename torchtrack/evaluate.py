@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from torchtrack._files import read_json
 from torchtrack.errors import TorchtrackError
 
 __all__ = ["LinkError", "JointError", "Evaluation", "evaluate", "format_evaluation"]
@@ -75,10 +76,10 @@ def _session_and_ground_truth(session_dir: Path, results_dir: Path):
         if not (results_dir / name).is_file():
             raise TorchtrackError(results_dir / name, "missing: not a finished torchtrack result folder")
     allow = False
+    info = read_json(run_path)
     try:
-        info = json.loads(run_path.read_text(encoding="utf-8"))
         allow = bool(info["config"]["model"]["allow_outside_meshes"])
-    except (OSError, ValueError, KeyError, TypeError):
+    except (KeyError, TypeError):
         pass  # an older or foreign run.json: meshes stay confined
     gt_dir = session_dir / "ground_truth"
     if not (gt_dir / "links.csv").is_file():

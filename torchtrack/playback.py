@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
-import json
 import math
 import os
 import time
@@ -50,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from torchtrack._files import atomic_target
+from torchtrack._files import atomic_target, read_json
 from torchtrack.errors import TorchtrackError
 
 __all__ = [
@@ -166,12 +165,7 @@ def load_playback(session_dir: str | os.PathLike, result_dir: str | os.PathLike)
     run_path = result / "run.json"
     if not run_path.is_file():
         raise TorchtrackError(run_path, "missing: not a finished result folder of 'torchtrack track'")
-    try:
-        run = json.loads(run_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise TorchtrackError(run_path, f"not valid JSON ({exc})") from None
-    except OSError as exc:
-        raise TorchtrackError(run_path, f"cannot read the file ({exc.strerror or exc})") from None
+    run = read_json(run_path)
     if not isinstance(run, dict) or not isinstance(run.get("frames"), list):
         raise TorchtrackError(run_path, "no per-frame 'frames' list: not a result of 'torchtrack track'")
     session = open_session(session_dir)

@@ -18,13 +18,13 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from torchtrack._files import read_json
 from torchtrack.errors import TorchtrackError
 from torchtrack.export.bvh import UNIT_SCALE, euler_angles, write_bvh
 from torchtrack.export.c3d import write_c3d
@@ -71,10 +71,7 @@ def _run_session(results: Path):
     run_path = results / "run.json"
     if not run_path.is_file():
         return None
-    try:
-        info = json.loads(run_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise TorchtrackError(run_path, f"not valid JSON ({exc})") from None
+    info = read_json(run_path)
     session = info.get("session") if isinstance(info, dict) else None
     if session is None:
         return None
