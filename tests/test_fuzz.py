@@ -526,6 +526,13 @@ def _urdf_cases() -> list[Case]:
         Case("mesh-missing", remove("model/meshes/torso.obj"), "refuse", words=("torso.obj",)),
         Case("mesh-garbage", write("model/meshes/torso.obj", bytes(range(256)) * 8), "refuse", words=("torso",)),
         Case("mesh-empty", write("model/meshes/torso.obj", ""), "refuse", words=("torso",)),
+        Case("mesh-vertex-1e6", write("model/meshes/torso.obj", "v 0 0 0\nv 1e6 0 0\nv 0 1 0\nf 1 2 3\n"), "refuse",
+             words=("torso.obj", "beyond")),
+        Case("mesh-vertex-nan", write("model/meshes/torso.obj", "v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n"), "refuse",
+             words=("torso.obj",)),
+        Case("mesh-face-index", write("model/meshes/torso.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99\n"), "refuse",
+             words=("torso",)),
+        Case("urdf-huge-file", append(URDF, "<!--" + "x" * (20 << 20) + "-->\n"), "refuse", words=("larger than",)),
         Case("mesh-path-escape", urdf_edit(r"meshes/torso\.obj", "../../outside/torso.obj"), "refuse",
              words=("outside",)),
         Case("mesh-absolute", urdf_edit(r"meshes/torso\.obj", "/etc/hostname"), "refuse", words=("outside",)),
@@ -680,6 +687,15 @@ def _sweep_cases() -> list[Case]:
              words=("nested",)),
         Case("sweep-unknown-table", sweep("[wobble]\n"), "refuse", cmd=dry, words=("wobble",)),
         Case("sweep-no-settings", sweep(""), "refuse", cmd=dry, words=("settings",)),
+        Case("sweep-synthetic-1e9-frames", lambda ws: (ws / "sweep.toml").write_text(
+            '[sweep.synthetic.g]\nprotocol = "groove"\nframes = 1000000000\n[grid]\n"filter.huber" = [1.0]\n'),
+             "refuse", cmd=dry, words=("frames",)),
+        Case("sweep-synthetic-huge-size", lambda ws: (ws / "sweep.toml").write_text(
+            '[sweep.synthetic.g]\nprotocol = "groove"\nsize = [100000, 100000]\n[grid]\n"filter.huber" = [1.0]\n'),
+             "refuse", cmd=dry, words=("size",)),
+        Case("sweep-synthetic-inf-noise", lambda ws: (ws / "sweep.toml").write_text(
+            '[sweep.synthetic.g]\nprotocol = "groove"\nnoise = inf\n[grid]\n"filter.huber" = [1.0]\n'),
+             "refuse", cmd=dry, words=("noise",)),
     ]
 
 
@@ -903,3 +919,38 @@ def test_max_memory_from_the_environment_is_parsed_and_lifted(base: Base, tmp_pa
     assert rc == 0, err
     assert limits.memory_limit() is None and os.environ[limits.ENV_VAR] == "64G"  # lifted, the variable restored
     assert limits.parse_size("1.5G") == 3 << 29 and limits.parse_size("512 MiB") == 512 << 20
+
+
+# ----------------------------------------------------------------------------------------
+# a run that fails after its output folder was made leaves nothing behind
+# ----------------------------------------------------------------------------------------
+def test_a_refused_write_leaves_no_result_folder(base: Base, tmp_path: Path, monkeypatch) -> None:
+    import torchtrack.io as tio
+    from torchtrack.errors import TorchtrackError
+
+    def refuse(out, **kwargs):
+        raise TorchtrackError(out, "refused here")
+
+    monkeypatch.setattr(tio, "write_results", refuse)
+    rc, _, err = _cli(["track", str(base.session), "--out", str(tmp_path / "a" / "b"), "--no-progress"])
+    assert rc == 2 and "refused here" in err
+    assert not (tmp_path / "a").exists()  # no config.toml, no tb/, not even the folders
+
+
+def test_running_out_of_memory_while_tracking_leaves_nothing(base: Base, tmp_path: Path, monkeypatch) -> None:
+    from torchtrack.tracker import Tracker
+
+    real = Tracker.motion_estimation
+
+    def starved(self, *args, **kwargs):
+        for k, rep in enumerate(real(self, *args, **kwargs)):
+            if k == 1:
+                raise MemoryError
+            yield rep
+
+    monkeypatch.setattr(Tracker, "motion_estimation", starved)
+    out = tmp_path / "out"
+    out.mkdir()  # an existing, empty folder stays as it was
+    rc, _, err = _cli(["track", str(base.session), "--out", str(out), "--no-progress"])
+    assert rc == 2 and err.strip().splitlines() == [err.strip()] and "out of memory" in err
+    assert list(out.iterdir()) == []

@@ -213,20 +213,21 @@ def _parse_synthetic(path: Path, data) -> tuple[SyntheticSession, ...]:
         if not isinstance(protocol, str):
             raise ConfigError(path, f"{where}: protocol (a string, e.g. \"groove\") is required")
         checks = {
-            "frames": lambda v: _int(v) and v >= 2,
-            "size": lambda v: isinstance(v, list) and len(v) == 2 and all(_int(x) and x >= 8 for x in v),
-            "seed": lambda v: _int(v) and v >= 0,
-            "noise": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
-            "shape_error_mm": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
+            "frames": lambda v: _int(v) and 2 <= v <= 100_000,
+            "size": lambda v: isinstance(v, list) and len(v) == 2 and all(_int(x) and 8 <= x <= 8192 for x in v),
+            "seed": lambda v: _int(v) and 0 <= v < 2**63,
+            "noise": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 255,
+            "shape_error_mm": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1000,
             "rig": lambda v: isinstance(v, str),
         }
         what = {
-            "frames": "an integer >= 2", "size": "[width, height], integers >= 8", "seed": "an integer >= 0",
-            "noise": "a number >= 0", "shape_error_mm": "a number >= 0", "rig": "a string",
+            "frames": "an integer in 2..100000", "size": "[width, height], integers in 8..8192",
+            "seed": "a 64-bit integer >= 0", "noise": "a number in 0..255 (grey levels)",
+            "shape_error_mm": "a number in 0..1000", "rig": "a string",
         }
         for k, ok in checks.items():
             if k in opts and not ok(opts[k]):
-                raise ConfigError(path, f"{where} {k} must be {what[k]}, got {opts[k]!r}")
+                raise ConfigError(path, f"{where} {k} must be {what[k]}, got {short_repr(opts[k])}")
         options = {k: v for k, v in opts.items() if k != "protocol"}
         if "size" in options:
             options["size"] = tuple(options["size"])

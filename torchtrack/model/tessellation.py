@@ -14,6 +14,7 @@ and a part's variation is epsilon_i = mean of epsilon_m over its nodes.
 from __future__ import annotations
 
 import math
+import os
 from os import PathLike
 
 import numpy as np
@@ -42,6 +43,11 @@ __all__ = [
     "farthest_point_sampling",
     "surface_nodes",
 ]
+
+#: Largest mesh file read, bytes: a subject's part is a few thousand triangles.
+MAX_MESH_BYTES = 256 << 20
+#: Largest coordinate of a mesh in its link frame after scaling, metres.
+MAX_MESH_EXTENT_M = 1000.0
 
 
 def _revolve(profile: np.ndarray, sections: int) -> trimesh.Trimesh:
@@ -126,6 +132,12 @@ def visual_mesh(visual: UrdfVisual, *, urdf_path: str | PathLike | None = None) 
     geom = visual.geometry
     if isinstance(geom, MeshGeometry):
         try:
+            size = os.path.getsize(geom.path)
+        except OSError as exc:
+            raise ModelError(geom.path, f"cannot read the mesh ({exc.strerror or exc})") from None
+        if size > MAX_MESH_BYTES:
+            raise ModelError(geom.path, f"mesh file of {size} bytes exceeds the limit of {MAX_MESH_BYTES}")
+        try:
             mesh = trimesh.load(geom.path, force="mesh", process=False)
         except Exception as exc:  # trimesh raises many types for unreadable files
             raise ModelError(geom.path, f"cannot read the mesh ({type(exc).__name__}: {exc})") from None
@@ -135,6 +147,12 @@ def visual_mesh(visual: UrdfVisual, *, urdf_path: str | PathLike | None = None) 
         if not np.isfinite(mesh.vertices).all():
             raise ModelError(geom.path, "the mesh has non-finite vertex coordinates")
         mesh.apply_transform(np.diag([*geom.scale, 1.0]))
+        if np.abs(mesh.vertices).max() > MAX_MESH_EXTENT_M:
+            raise ModelError(
+                geom.path,
+                f"mesh coordinates reach beyond +-{MAX_MESH_EXTENT_M:g} m after scaling (millimetres without "
+                "scale=\"0.001\"?)",
+            )
     elif isinstance(geom, BoxGeometry):
         mesh = box_mesh(geom.size)
     elif isinstance(geom, CylinderGeometry):

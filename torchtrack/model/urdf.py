@@ -45,6 +45,8 @@ __all__ = [
     "origin_matrix",
 ]
 
+#: Largest URDF file read, bytes.
+MAX_URDF_BYTES = 16 << 20
 #: Largest length, offset or mesh scale in a URDF (metres): a subject fits in a few metres.
 MAX_LENGTH_M = 1000.0
 #: Largest magnitude of an origin's roll, pitch or yaw (radians).
@@ -419,9 +421,12 @@ def read_urdf(
     root_dir = Path(os.path.realpath(path.parent if root is None else root))
     reader = _Reader(path, root_dir, allow_outside)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            data = f.read(MAX_URDF_BYTES + 1)
     except OSError as exc:
         raise reader.fail(f"cannot read the file ({exc.strerror or exc})") from None
+    if len(data) > MAX_URDF_BYTES:
+        raise reader.fail(f"file larger than {MAX_URDF_BYTES} bytes; not a subject model")
     try:
         elem = SafeET.fromstring(data, forbid_dtd=True, forbid_entities=True, forbid_external=True)
     except defusedxml.DefusedXmlException:
