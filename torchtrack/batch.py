@@ -149,9 +149,11 @@ def _one_line(exc: BaseException) -> str:
 
 def _read_run(out: Path) -> dict | None:
     """``run.json`` of a finished result folder, or ``None`` when the results are not complete."""
+    from torchtrack._files import read_json
+
     try:
-        info = json.loads((out / "run.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        info = read_json(out / "run.json")
+    except TorchtrackError:
         return None
     if not isinstance(info, dict) or not isinstance(info.get("frames"), list) or "timings" not in info:
         return None
@@ -224,6 +226,8 @@ class _Plan:
 
 def _plan(archive: Path, root: Path, options: BatchOptions, batch_size: int) -> _Plan:
     from torchtrack.io import open_session
+    from torchtrack.io.outputs import check_output_folder
+    from torchtrack.io.preflight import check_session
 
     found = find_sessions(archive, exclude=[root])
     if not found:
@@ -249,7 +253,9 @@ def _plan(archive: Path, root: Path, options: BatchOptions, batch_size: int) -> 
             done.add(rel)
             continue
         try:
+            check_output_folder(out)
             session = open_session(sdir, allow_outside_meshes=allow)
+            check_session(session)  # what track would refuse is invalid here, not failed later
             if options.frames is not None:
                 start, end = options.frames
                 if not (0 <= start < end <= session.n_frames):
@@ -298,7 +304,9 @@ def _track(members: Sequence[tuple[str, str, str]], options: BatchOptions) -> st
             config_source=options.config_source, model=options.model,
         )
     except Exception as exc:  # noqa: BLE001 - reported per session; the caller decides on retries
-        return _one_line(exc)
+        from torchtrack.limits import memory_error_message
+
+        return memory_error_message(exc) or _one_line(exc)
     return None
 
 
@@ -365,6 +373,9 @@ def _worker_init(threads: int, parent: int) -> None:
 
     torch.set_num_threads(threads)
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="watch-parent").start()
+    from torchtrack.limits import apply_from
+
+    apply_from(None)  # --max-memory, passed on in the environment: each worker on its own
 
 
 def _ray_track_group(members: list[tuple[str, str, str]], options: BatchOptions) -> list[tuple[str, str | None]]:
@@ -716,7 +727,10 @@ def run_batch(
     if Path(os.path.realpath(root)) == Path(os.path.realpath(archive)):
         raise TorchtrackError(root, "the results root is the archive itself; choose another --out")
     find_sessions(archive)  # a missing archive fails before the results root is made
-    root.mkdir(parents=True, exist_ok=True)
+    from torchtrack.io.outputs import check_output_folder, make_folder
+
+    check_output_folder(root, files=("summary.csv", _LOCK_NAME))  # before any work, not when it is done
+    make_folder(root)
     lock = _lock(root)
     try:
         for p in root.glob(".summary.csv.*.tmp"):  # left by a killed run
@@ -795,6 +809,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dtype", default="float32", choices=_DTYPES)
     parser.add_argument("--frames", nargs=2, type=int, metavar=("START", "END"), help="frame range, END exclusive")
     parser.add_argument("--model", metavar="URDF", help="track every session with this model (e.g. from acquire)")
+    parser.add_argument(
+        "--max-memory", metavar="SIZE",
+        help="stop a worker's session with an error beyond this much memory per process, e.g. 8G",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:

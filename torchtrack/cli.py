@@ -8,6 +8,7 @@ status 2, without a traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -18,11 +19,16 @@ __all__ = ["main", "build_parser"]
 
 def _cmd_validate(args: argparse.Namespace) -> int:
     from torchtrack.io import describe_session, open_session
+    from torchtrack.io.preflight import check_trackable
 
     session = open_session(args.session, allow_outside_meshes=args.allow_outside_meshes)
     model = session.load_model()
+    check_trackable(session, model)  # what track refuses, validate refuses
     for cam in session.camera_names:  # decode one frame per camera: catches unreadable videos early
         session.frame(cam, 0)
+        session.background(cam)
+        session.mask(cam, 0)
+    session.ground_truth()
     print(describe_session(session))
     print(f"model: {len(model.part_names)} parts, {model.nodes_local.shape[0]} surface nodes")
     print("ok")
@@ -103,11 +109,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from torchtrack.evaluate import evaluate, format_evaluation
+    from torchtrack.io.outputs import check_output_folder
     from torchtrack.io.results import atomic_write_text
 
+    out = Path(args.json) if args.json else Path(args.results) / "eval.json"
+    check_output_folder(out.parent, files=(out.name,))  # before the work, not after it
     ev = evaluate(args.session, args.results)
     print(format_evaluation(ev))
-    out = Path(args.json) if args.json else Path(args.results) / "eval.json"
     atomic_write_text(out, ev.to_json())
     print(f"\nwrote {out}")
     return 0
@@ -163,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
         "'auto' (the default: [initial] when it fits the first frame, else a search)",
     )
     p.add_argument("--model", metavar="URDF", help="track with this model (e.g. from 'torchtrack acquire')")
+    p.add_argument("--max-memory", metavar="SIZE", help="stop with an error beyond this much memory, e.g. 8G")
     p.set_defaults(func=_cmd_track)
 
     p = sub.add_parser("export", help="export a result folder to TRC, MOT, C3D or BVH")
@@ -201,14 +210,29 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from torchtrack import limits
+
+    env, limited = os.environ.get(limits.ENV_VAR), False
     try:
+        limited = limits.apply_from(getattr(args, "max_memory", None))
         return int(args.func(args) or 0)
     except TorchtrackError as exc:
         print(f"torchtrack: error: {exc}", file=sys.stderr)
         return 2
+    except (MemoryError, RuntimeError) as exc:
+        message = limits.memory_error_message(exc)
+        if message is None:
+            raise
+        print(f"torchtrack: error: {message}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("torchtrack: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if limited:  # main() called in-process: the next call starts unlimited, as a new process would
+            limits.clear_memory_limit()
+            if env is not None:
+                os.environ[limits.ENV_VAR] = env
 
 
 if __name__ == "__main__":

@@ -226,6 +226,8 @@ def track_sessions(
     from tqdm.auto import tqdm
 
     from torchtrack.io import open_session, write_results
+    from torchtrack.io.outputs import ResultFolders
+    from torchtrack.io.preflight import check_trackable
     from torchtrack.io.results import atomic_write_text
     from torchtrack.tblog import RunLogger
     from torchtrack.tracker import Tracker, initial_state, shared_config
@@ -241,11 +243,7 @@ def track_sessions(
     if len(set(resolved)) != len(resolved):
         dup = next(o for o in resolved if resolved.count(o) > 1)
         raise TorchtrackError(dup, "two sessions would write the same result folder (same folder name?)")
-    for o in out_dirs:
-        if o.exists() and not o.is_dir():
-            raise TorchtrackError(o, "the result folder is a file")
-        if (o / "run.json").exists() and not overwrite:
-            raise TorchtrackError(o, "results exist; pass --overwrite to replace them")
+    folders = ResultFolders(out_dirs, overwrite=overwrite)  # checked before anything is read or written
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
@@ -280,6 +278,7 @@ def track_sessions(
         model = BodyModel.from_urdf(
             model_path, allow_outside=allow, node_budget=config.model.node_budget, dtype=dtype, device=device
         )
+    check_trackable(first, model)  # the sessions share this model
     cameras = first.cameras.to(device=device, dtype=dtype)
     root = torch.as_tensor(first.root_pose(), dtype=dtype, device=device)
     for s in sessions:  # a model handed over from elsewhere must have the session's [initial] joints
@@ -313,8 +312,8 @@ def track_sessions(
     searched = torch.tensor([starts[i][1]["source"] == "search" for i in row_sources])
     q_std = torch.where(searched, config.search.start_q_std, float("nan"))
     u0, P0 = initial_state(model, q0, row_configs, q_std=q_std)
+    folders.create()  # validation is over: from here on, a failure discards what was written
     for o in out_dirs:
-        o.mkdir(parents=True, exist_ok=True)
         if overwrite and (o / "tb").is_dir():
             shutil.rmtree(o / "tb")  # no mix of old and new TensorBoard runs
     logger = RunLogger(out_dirs, model.part_names, list(cameras.names)) if config.output.tensorboard else None
@@ -324,6 +323,7 @@ def track_sessions(
     totals: dict[str, float] = {}
     t_run = time.perf_counter()
     bar = tqdm(total=end - start, desc="tracking", unit="frame", disable=not config.output.progress)
+    finished = False
     try:
         hyp = group if K > 1 else None
         for rep in tracker.motion_estimation(start, end, u0, P0, source, settle=searched, hypotheses=hyp):
@@ -348,12 +348,15 @@ def track_sessions(
                  "hypotheses": None if K == 1 else _hypotheses_record(q_rep, rep.log_weights, group, best)}
             )
             bar.update(1)
+        finished = True
     finally:
         source.close()
         tracker.close()
         bar.close()
         if logger is not None:
             logger.close()
+        if not finished:
+            folders.discard_all()
     run_s = time.perf_counter() - t_run
 
     frames_arr = np.array([r["frame"] for r in reports])
@@ -406,8 +409,9 @@ def track_sessions(
                 o, joint_names=model.joint_names, frames=fr, times=fr / s.fps, q=q.numpy(),
                 link_names=model.link_names, link_poses=poses.numpy(), run_info=info, overwrite=overwrite,
             )
-        except TorchtrackError as exc:  # one bad session does not cost the others their results
-            failures.append(str(exc))
+        except (TorchtrackError, OSError) as exc:  # one bad session does not cost the others their results
+            folders.discard(o)
+            failures.append(str(exc) if isinstance(exc, TorchtrackError) else f"{o}: cannot write ({exc.strerror})")
             continue
         infos.append(info)
     if failures:
