@@ -57,9 +57,11 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     (:func:`~torchtrack.search.reacquire_part`) and resume tracking them.
 
     A part is lost when its support (:meth:`Tracker.silhouette_support`) is below ``lost_support``; the
-    search starts from the topmost lost part of each limb and keeps its parent chain. A found
-    part's joints (and those below it) take the found values, zero velocity and the start
-    covariance; an element all of whose lost parts were found is tracked again at this frame.
+    search starts from the topmost lost part of each limb and keeps its parent chain. A part is
+    found when its support at the found pose is at least ``[search] fit_support``; its joints (and
+    those below it) then take the found values, zero velocity, the start variance of the velocity and
+    ``[search] start_q_std`` for the joints; an element all of whose lost parts were found is
+    tracked again at this frame.
     A failed search is tried again ``[search] retry_frames`` later.
 
     Returns:
@@ -101,14 +103,15 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
             res = reacquire_part(scorer, S, u[b, D:], p, hull=hull)
             found = float(scorer.support(res.q[None].to(u))[0, p])
             event = {"frame": k, "part": names[p], "score": round(res.score, 5), "support": round(found, 4)}
-            if found >= tracker.lost_support[b]:
+            if found >= S.fit_support:
                 dofs = torch.tensor(limb_dofs(tracker.model, p)[1], dtype=torch.long, device=u.device)
                 u[b, D + dofs] = res.q.to(u)[dofs]
                 u[b, dofs] = 0.0  # the velocity of a part found again is unknown
                 idx = torch.cat([dofs, D + dofs])
                 P[b, idx, :] = 0.0
                 P[b, :, idx] = 0.0
-                P[b, idx, idx] = P_start[b, idx, idx]
+                P[b, dofs, dofs] = P_start[b, dofs, dofs]  # the velocity's start variance
+                P[b, D + dofs, D + dofs] = S.start_q_std**2
                 event.update(event="reacquired", frames_lost=k - memory.found(b, p))
                 notes[b].append(f"{names[p]}: re-acquired by search (support {100 * found:.0f}%)")
             else:

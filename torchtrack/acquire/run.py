@@ -147,6 +147,26 @@ def _write_atomic(out: Path, overwrite: bool, fill) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _searched_start(session, model, cameras, root) -> torch.Tensor:
+    """(D,) frame 0's pose by the pose search (:func:`~torchtrack.search.find_start`) on its silhouettes."""
+    from torchtrack.config import TrackerConfig
+    from torchtrack.evidence import BackgroundModel
+    from torchtrack.evidence.silhouette import subtract_background
+    from torchtrack.search import find_start
+
+    cfg = TrackerConfig()
+    sils = []
+    for c in session.camera_names:
+        if session.has_masks:
+            sils.append(torch.as_tensor(session.mask(c, 0)) > 0.5)
+            continue
+        bg = BackgroundModel.from_images(torch.from_numpy(session.background(c)).float(),
+                                         k_sigma=cfg.evidence.k_sigma, margin=cfg.evidence.margin)
+        sils.append(subtract_background(torch.from_numpy(session.frame(c, 0)).float(), bg)[1])
+    q, _ = find_start(model, cameras, root, sils, cfg.search, None, mode="search")
+    return q.to(torch.float64)
+
+
 def acquire(
     session_dir: str | os.PathLike,
     out: str | os.PathLike,
@@ -215,7 +235,10 @@ def acquire(
             # a first shape from frame 0, whose pose [initial] gives: the tracker then keeps the limbs
             t0 = time.perf_counter()
             sdt0, _ = observed_outlines(session, [0])
-            q_init = torch.as_tensor(session.initial_q(), dtype=torch.float64)[None]
+            if session.initial:
+                q_init = torch.as_tensor(session.initial_q(), dtype=torch.float64)[None]
+            else:  # no [initial]: the pose search finds frame 0's pose with the template
+                q_init = _searched_start(session, model, cameras, root)[None]
             quick = dataclasses.replace(
                 settings, rounds=min(settings.rounds, 3), iterations=min(settings.iterations, 20)
             )

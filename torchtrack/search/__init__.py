@@ -77,6 +77,15 @@ def part_tree(model) -> tuple[list[int], list[list[int]]]:
     return parent, own
 
 
+def _ancestors(parent: list[int], p: int) -> list[int]:
+    """The parts above part ``p``, nearest first."""
+    out = []
+    while parent[p] >= 0:
+        p = parent[p]
+        out.append(p)
+    return out
+
+
 def _subtree(parent: list[int], p: int) -> list[int]:
     out, frontier = [p], [p]
     while frontier:
@@ -372,10 +381,10 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
     """Search a lost part and the parts below it again, keeping the rest of the pose.
 
     The search covers the part's own joints and those of its subtree, with every other part drawn
-    at ``q`` (against ``hull`` where one is given, then polished against the silhouettes); when the
-    best still leaves the part mostly outside the silhouettes (``settings.fit_support``), it is
-    repeated from the parent part (a forearm lost because its upper arm is wrong), up to the limb's
-    first part.
+    at ``q`` (against ``hull`` where one is given, then polished against the silhouettes), and again
+    from each part above it up to the limb's first part (a forearm may be lost because its upper arm
+    is wrong, which an upper arm hidden inside the torso's silhouettes does not show by its support);
+    the pose that fits the silhouettes best wins.
 
     Args:
         scorer: the frame's :class:`SilhouetteScorer`.
@@ -391,7 +400,8 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
     broad = hull if hull is not None else scorer
     # rounded, so that an estimate that differs by float rounding (a batch of another size) searches alike
     q = (q.detach().cpu().double() * 1e5).round() / 1e5
-    evals, p, score = 0, part, float("nan")
+    evals, p = 0, part
+    best_q, score = q, float("inf")
     while True:
         parts = _subtree(parent, p)
         others = [x for x in range(len(parent)) if x not in parts]
@@ -401,13 +411,12 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
             pop, s, n = _anneal(scorer, pop[0], dofs, parts, Backdrop(q, others), settings, gen,
                                 seeds=pop[:1], spread=0.03)
             evals += n
-            q, score = pop[0].clone(), float(s[0])
-            sup = float(scorer.support(q[None].to(model.lower))[0, part])
-            if sup != sup or sup >= settings.fit_support:
-                break
+            if float(s[0]) < score:  # scores of one frame's silhouettes compare across levels
+                best_q, score = pop[0].clone(), float(s[0])
         if parent[p] < 0 or parent[parent[p]] < 0:
             break  # the limb's first part: its parent is a root, whose state is kept
         p = parent[p]
+    q = best_q
     return SearchResult(q, score, torch.zeros(0, model.n_dof, dtype=torch.float64),
                         torch.zeros(0, dtype=torch.float64), evals)
 
