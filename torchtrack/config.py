@@ -269,7 +269,7 @@ class SearchSettings:
     decay: float = field(default=0.6, metadata=_range(0.0, 1.0, lo_open=True))
     passes: int = field(default=2, metadata=_range(1, 20))
     max_cells: int = field(default=112, metadata=_range(16, 4096))
-    fit_support: float = field(default=0.85, metadata=_range(0.0, 1.0))
+    fit_support: float = field(default=0.75, metadata=_range(0.0, 1.0))
     settle: int = field(default=2, metadata=_range(0, 100))
     start_q_std: float = field(default=0.05, metadata=_range(0.0, 10.0, lo_open=True))
     ambiguity_ratio: float = field(default=1.1, metadata=_range(1.0, 100.0))
