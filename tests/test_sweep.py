@@ -298,10 +298,14 @@ def test_configs_that_cannot_share_a_batch_are_refused(sessions, tmp_path):
 # ------------------------------------------------------------------------------------------ the command
 def test_sweep_end_to_end(sessions, tmp_path, capsys):
     a, b = sessions
+    # a re-acquisition search starts from the state it is handed: batched and alone differ by the union
+    # of the regions of interest, which a search can carry further than the tracker does; none here
+    _write(tmp_path / "base.toml", "[search]\nreacquire = false\n")
     path = _write(tmp_path / "sweep.toml", f"""
 [sweep]
 sessions = ["{a}", "{b}"]
 out = "out"
+base_config = "base.toml"
 [grid]
 "filter.acc_std" = [30.0, 120.0]
 "matching.eps_scale" = [0.8, 1.0]
@@ -340,7 +344,7 @@ out = "out"
     assert got == pytest.approx(float({r["setting"]: r for r in rows}["setting-02"]["landmark_mean_mm"]), rel=1e-5)
     # a batched setting is its single run up to the union of the regions of interest
     alone = tmp_path / "alone"
-    cfg = QUIET.replace(filter={"acc_std": 120.0}, matching={"eps_scale": 0.8})
+    cfg = QUIET.replace(filter={"acc_std": 120.0}, matching={"eps_scale": 0.8}, search={"reacquire": False})
     track_sessions([b], [alone], cfg, dtype=F64)
     np.testing.assert_allclose(_q(out / "setting-02" / "b"), _q(alone), atol=1e-3, rtol=0)
 
