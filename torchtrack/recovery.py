@@ -22,11 +22,13 @@ __all__ = ["LossMemory", "reacquire", "manage_hypotheses"]
 
 class LossMemory:
     """What :func:`reacquire` remembers between frames, per (element, part): the frame a part
-    was lost at, and the frame a failed search is tried again at. The loop holds it and passes it on."""
+    was lost at, the frame a failed search is tried again at, and the frame it was last re-acquired
+    at. The loop holds it and passes it on."""
 
     def __init__(self) -> None:
         self._since: dict[tuple[int, int], int] = {}
         self._retry: dict[tuple[int, int], int] = {}
+        self._found_at: dict[tuple[int, int], int] = {}
 
     def lost(self, b: int, p: int, k: int) -> bool:
         """Note that part ``p`` of element ``b`` is lost at frame ``k``; True when it was not lost before."""
@@ -45,6 +47,13 @@ class LossMemory:
     def failed(self, b: int, p: int, retry_at: int) -> None:
         self._retry[(b, p)] = retry_at
 
+    def held(self, b: int, p: int, k: int) -> bool:
+        """Note a re-acquisition of the part at frame ``k``; False when it was re-acquired at frame
+        ``k - 1`` as well (lost again at once: the frame still counts as lost)."""
+        last = self._found_at.get((b, p))
+        self._found_at[(b, p)] = k
+        return last != k - 1
+
     def found(self, b: int, p: int) -> int:
         """Forget the part's loss; returns the frame it was lost at."""
         self._retry.pop((b, p), None)
@@ -61,7 +70,8 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     found when its support at the found pose is at least ``[search] fit_support``; its joints (and
     those below it) then take the found values, zero velocity, the start variance of the velocity and
     ``[search] start_q_std`` for the joints; an element all of whose lost parts were found is
-    tracked again at this frame.
+    tracked again at this frame, unless a part was also re-acquired at the frame before (it was lost
+    again at once: the frame still counts as lost).
     A failed search is tried again ``[search] retry_frames`` later.
 
     Returns:
@@ -112,8 +122,12 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
                 P[b, :, idx] = 0.0
                 P[b, dofs, dofs] = P_start[b, dofs, dofs]  # the velocity's start variance
                 P[b, D + dofs, D + dofs] = S.start_q_std**2
+                held = memory.held(b, p, k)
                 event.update(event="reacquired", frames_lost=k - memory.found(b, p))
                 notes[b].append(f"{names[p]}: re-acquired by search (support {100 * found:.0f}%)")
+                if not held:  # found on the last frame too and lost again since: it does not hold yet
+                    notes[b].append(f"{names[p]}: lost again one frame after its re-acquisition")
+                    remaining.append(p)
             else:
                 event.update(event="search failed")
                 memory.failed(b, p, k + S.retry_frames)
