@@ -441,7 +441,8 @@ def find_start(model, cameras, root, silhouettes, settings, q_given: torch.Tenso
         silhouettes: per camera the frame's observed silhouette (H, W) bool, or None.
         settings: :class:`~torchtrack.config.SearchSettings`.
         q_given: (D,) the session's ``[initial]`` pose, or None where the session has none.
-        mode: ``"auto"``, ``"search"`` or ``"given"`` (default: ``settings.init``).
+        mode: ``"auto"`` (keep ``q_given`` when it fits, else search) or ``"search"`` (default:
+            ``settings.init``; ``"given"`` is the caller's: it needs no images).
 
     Returns:
         q (D,) and a record for ``run.json``: ``source`` (``"given"`` or ``"search"``), the given
@@ -454,17 +455,12 @@ def find_start(model, cameras, root, silhouettes, settings, q_given: torch.Tenso
     scorer = None
     info: dict = {"mode": mode}
     if q_given is not None:
-        if mode == "given":
-            return q_given, {**info, "source": "given"}
         scorer, hull = frame_scorers(model, cameras, root, silhouettes, settings)
         sup = scorer.support(q_given[None].to(device=model.device, dtype=model.dtype))[0]
         info["given_support"] = {n: (None if v != v else round(float(v), 4)) for n, v in zip(model.part_names, sup)}
         fits = bool(((sup >= settings.fit_support) | torch.isnan(sup)).all())
         if mode == "auto" and fits:
             return q_given, {**info, "source": "given"}
-    elif mode == "given":
-        return model.clamp(torch.zeros(model.n_dof, dtype=model.dtype, device=model.device)), {
-            **info, "source": "given"}
     t0 = time.perf_counter()
     if scorer is None:
         scorer, hull = frame_scorers(model, cameras, root, silhouettes, settings)

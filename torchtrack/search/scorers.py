@@ -64,8 +64,7 @@ class SilhouetteScorer:
     """
 
     def __init__(self, model, cameras, root, silhouettes, *, max_cells: int = 112,
-                 max_points_per_part: int = 6000, seed: int = 0, coarse: bool = True,
-                 near_cells: tuple[int, ...] = ()) -> None:
+                 max_points_per_part: int = 6000, seed: int = 0, coarse: bool = True) -> None:
         self.model = model
         self.cameras = cameras.to(device=model.device, dtype=model.dtype)
         self.root = torch.as_tensor(root).to(device=model.device, dtype=model.dtype)
@@ -98,9 +97,7 @@ class SilhouetteScorer:
             for c in range(C)
         ])
         outside_cost = torch.as_tensor(1.0 + np.minimum(dist, 40.0) / 4.0, dtype=torch.float32)
-        self._weight = torch.where(sil, 0.0, outside_cost)[self.has_view].flatten(1)  # (views, h*w)
-        #: dilation radii of the model silhouette's partial credit, cells (half as many on the coarse grid)
-        self.near_cells = near_cells
+        self._weight = torch.where(sil, -1.0, outside_cost)[self.has_view].flatten(1)  # (views, h*w)
         # dense surface samples: about two per cell at the nearest part's depth
         depth = (self.cameras.world_to_camera(self.root[None, :3, 3])[..., 2]).abs().min().item()
         f = float(self.cameras.K[:, 0, 0].min())
@@ -115,8 +112,7 @@ class SilhouetteScorer:
         #: the same scorer on a grid of half the cells (4x cheaper), for the search's first rounds
         self.coarse = (
             SilhouetteScorer(model, cameras, root, silhouettes, max_cells=max(8, max_cells // 2),
-                             max_points_per_part=max_points_per_part, seed=seed, coarse=False,
-                             near_cells=tuple(max(1, r // 2) for r in near_cells))
+                             max_points_per_part=max_points_per_part, seed=seed, coarse=False)
             if coarse else self
         )
 
@@ -167,28 +163,15 @@ class SilhouetteScorer:
     def score_masks(self, m: torch.Tensor) -> torch.Tensor:
         """(N,) scores of rendered silhouettes ``m: (N, C, h, w)`` (lower is better, 0 perfect).
 
-        Per camera, ``(|S| + sum over the model's cells of w + credit) / |S|``: ``w`` is the outside
-        cost outside the silhouette ``S`` and 0 inside it; the credit is minus the fraction of ``S``
-        the model explains: a cell of ``S`` covered by the model counts ``1 / (1 + k)``, and as much
-        again for each of the model's ``k`` dilations by :attr:`near_cells` that reaches it. A limb near its silhouette
-        thus already scores better than one far from it (wide basins for the search), while a pose
-        that covers the silhouette exactly still scores best.
+        Per camera, ``(|S| + sum over the model's cells of w) / |S|`` with ``w = -1`` inside the
+        silhouette ``S`` (a cell of it explained) and the outside cost elsewhere.
         """
         views = self.has_view
         if not bool(views.any()):
             return torch.zeros(m.shape[0], dtype=torch.float64)
         N = m.shape[0]
-        m = m[:, views]
         hw = self.h * self.w
-        sil = self.silhouette[views].reshape(-1, hw).float()
-        share = 1.0 / (1 + len(self.near_cells))
-        total = torch.einsum("nck,ck->nc", m.reshape(N, -1, hw).float(), self._weight - share * sil)
-        grown, done = m, 0
-        for r in self.near_cells:
-            for _ in range(r - done):
-                grown = self._grow(grown, erode=False)
-            done = r
-            total -= share * torch.einsum("nck,ck->nc", grown.reshape(N, -1, hw).float(), sil)
+        total = torch.einsum("nck,ck->nc", m[:, views].reshape(N, -1, hw).float(), self._weight)
         area = self.area[views]
         return ((area + total.double()) / area.clamp_min(1)).mean(1)
 
