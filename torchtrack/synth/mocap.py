@@ -36,13 +36,13 @@ _PREFIX = "Derrick:"
 
 
 def default_mocap_path() -> Path:
-    """The tennis-serve clip: ``$TORCHTRACK_MOCAP_DIR``, ``<repo>/data/mocap`` or the shared data folder."""
+    """The tennis-serve clip: in ``$TORCHTRACK_MOCAP_DIR`` when set, else the copy the package carries
+    (``torchtrack/data/mocap``, with its licence)."""
     name = "tennis_serve.c3d"
     cands = []
     if os.environ.get("TORCHTRACK_MOCAP_DIR"):
         cands.append(Path(os.environ["TORCHTRACK_MOCAP_DIR"]) / name)
-    cands.append(Path(__file__).resolve().parents[2] / "data" / "mocap" / name)
-    cands.append(Path("/work/shared/data/mocap") / name)
+    cands.append(Path(__file__).resolve().parents[1] / "data" / "mocap" / name)
     for c in cands:
         if c.is_file():
             return c
