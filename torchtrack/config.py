@@ -257,6 +257,11 @@ class SearchSettings:
         ambiguity_rad: ... and its searched joints differ from the best's by more than this, rad.
         reacquire: search a part again from the images when it is lost, and resume tracking it.
         retry_frames: a re-acquisition search that failed is tried again this many frames later.
+        unexplained: a tracked element whose model leaves more than this fraction of the observed
+            silhouette uncovered, in at least two cameras (or the only one that sees it), has a limb
+            in a wrong place that still lies inside the silhouettes (an arm hidden before the
+            torso), which no part's support shows: every limb is searched again and the best fit
+            kept. Raise it for silhouettes with holes or shadows; 1 turns the check off.
         min_views: the start frame is the first with an observed silhouette in at least this many
             cameras; the frames before it are predicted only.
         seed: seeds the search's random samples (a run is deterministic).
@@ -276,6 +281,7 @@ class SearchSettings:
     ambiguity_rad: float = field(default=0.35, metadata=_range(0.0, 10.0, lo_open=True))
     reacquire: bool = True
     retry_frames: int = field(default=1, metadata=_range(1, 10**6))
+    unexplained: float = field(default=0.04, metadata=_range(0.0, 1.0, lo_open=True))
     min_views: int = field(default=2, metadata=_range(1, 1000))
     seed: int = field(default=0, metadata=_range(0, 2**31 - 1))
 

@@ -17,7 +17,7 @@ import torch
 
 from torchtrack.filter import EKFState
 
-__all__ = ["LossMemory", "reacquire", "manage_hypotheses"]
+__all__ = ["LossMemory", "reacquire", "explain", "manage_hypotheses"]
 
 
 class LossMemory:
@@ -29,6 +29,7 @@ class LossMemory:
         self._since: dict[tuple[int, int], int] = {}
         self._retry: dict[tuple[int, int], int] = {}
         self._found_at: dict[tuple[int, int], int] = {}
+        self._tries: dict[tuple[int, int], int] = {}
 
     def lost(self, b: int, p: int, k: int) -> bool:
         """Note that part ``p`` of element ``b`` is lost at frame ``k``; True when it was not lost before."""
@@ -54,6 +55,18 @@ class LossMemory:
         self._found_at[(b, p)] = k
         return last != k - 1
 
+    def failed_again(self, b: int, p: int) -> int:
+        """Count one more failure in a row of the search for part ``p`` (-1: the element's unexplained
+        silhouette); returns the count."""
+        n = self._tries.get((b, p), 0) + 1
+        self._tries[(b, p)] = n
+        return n
+
+    def explained(self, b: int) -> None:
+        """The element's silhouettes are explained again: forget its failed searches for them."""
+        self._tries.pop((b, -1), None)
+        self._retry.pop((b, -1), None)
+
     def found(self, b: int, p: int) -> int:
         """Forget the part's loss; returns the frame it was lost at."""
         self._retry.pop((b, p), None)
@@ -66,9 +79,10 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     (:func:`~torchtrack.search.reacquire_part`) and resume tracking them.
 
     A part is lost when its support (:meth:`Tracker.silhouette_support`) is below ``lost_support``; the
-    search starts from the topmost lost part of each limb and keeps its parent chain. A part is
-    found when its support at the found pose is at least ``[search] fit_support``; its joints (and
-    those below it) then take the found values, zero velocity, the start variance of the velocity and
+    search starts from the topmost lost part of each limb and keeps the root part's state. A part is
+    found when its support at the found pose is at least ``[search] fit_support``; the joints the
+    search changed (those of the lost part's subtree, or of a part above it where the search from
+    there fit better) then take the found values, zero velocity, the start variance of the velocity and
     ``[search] start_q_std`` for the joints; an element all of whose lost parts were found is
     tracked again at this frame, unless a part was also re-acquired at the frame before (it was lost
     again at once: the frame still counts as lost).
@@ -114,14 +128,7 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
             found = float(scorer.support(res.q[None].to(u))[0, p])
             event = {"frame": k, "part": names[p], "score": round(res.score, 5), "support": round(found, 4)}
             if found >= S.fit_support:
-                dofs = torch.tensor(limb_dofs(tracker.model, p)[1], dtype=torch.long, device=u.device)
-                u[b, D + dofs] = res.q.to(u)[dofs]
-                u[b, dofs] = 0.0  # the velocity of a part found again is unknown
-                idx = torch.cat([dofs, D + dofs])
-                P[b, idx, :] = 0.0
-                P[b, :, idx] = 0.0
-                P[b, dofs, dofs] = P_start[b, dofs, dofs]  # the velocity's start variance
-                P[b, D + dofs, D + dofs] = S.start_q_std**2
+                _resume(u, P, P_start, b, limb_dofs(tracker.model, res.part)[1], res.q, S.start_q_std)
                 held = memory.held(b, p, k)
                 event.update(event="reacquired", frames_lost=k - memory.found(b, p))
                 notes[b].append(f"{names[p]}: re-acquired by search (support {100 * found:.0f}%)")
@@ -135,6 +142,100 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
             events[b].append(event)
         if not remaining and not any("update refused" in n for n in notes[b]):
             status[b] = "tracked"
+    return EKFState(u, P), events
+
+
+def _resume(u: torch.Tensor, P: torch.Tensor, P_start: torch.Tensor, b: int, dofs: list[int], q: torch.Tensor,
+            q_std: float) -> None:
+    """Resume tracking the joints ``dofs`` of element ``b`` from a searched pose ``q`` (D,), in place: the
+    found angles with variance ``q_std**2``, zero velocity (a part found again moves at an unknown
+    rate) with its start variance, and no correlation with the other joints."""
+    D = P_start.shape[-1] // 2
+    dofs = torch.tensor(dofs, dtype=torch.long, device=u.device)
+    u[b, D + dofs] = q.to(u)[dofs]
+    u[b, dofs] = 0.0
+    idx = torch.cat([dofs, D + dofs])
+    P[b, idx, :] = 0.0
+    P[b, :, idx] = 0.0
+    P[b, dofs, dofs] = P_start[b, dofs, dofs]
+    P[b, D + dofs, D + dofs] = q_std**2
+
+
+def _excess(frac: torch.Tensor) -> float:
+    """The unexplained fraction of a pose that counts: the second largest over the cameras that see a
+    silhouette (the largest where only one does), so that one camera's bad mask alone does not count."""
+    f = frac[~torch.isnan(frac)].sort(descending=True).values
+    return float(f[min(1, len(f) - 1)]) if len(f) else 0.0
+
+
+def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], images, notes, k: int,
+            memory: LossMemory):
+    """Search the limbs of every tracked element whose model leaves part of the silhouettes unexplained.
+
+    A limb tracked in a wrong place that still lies inside the observed silhouettes (an arm
+    before the torso, where the true arm is beside it) keeps its support, so :func:`reacquire`
+    never sees it; the true arm's pixels are left uncovered instead. When more than ``[search]
+    unexplained`` of the silhouette is uncovered (:meth:`SilhouetteScorer.unexplained`, in the
+    second worst camera), every limb (a child part of a root part, with its subtree) is searched
+    again with the rest of the pose kept (:func:`~torchtrack.search.reacquire_part`), and the pose
+    that fits best is taken when it fits better than the estimate and explains the silhouettes.
+    Otherwise the element is lost at this frame and the search is tried again after
+    ``[search] retry_frames`` times the number of failures in a row.
+
+    Returns:
+        the new state and, per element, the events of this frame (``reacquired`` or ``search failed``,
+        with ``reason`` ``"unexplained silhouette"``, the limb, the score and the unexplained fraction).
+    """
+    from torchtrack.search import frame_scorers, limb_dofs, part_tree, reacquire_part
+
+    S = tracker.config.search
+    events: list[list[dict]] = [[] for _ in status]
+    if S.unexplained >= 1.0:
+        return state, events
+    D = tracker.model.n_dof
+    parent, _ = part_tree(tracker.model)
+    names = tracker.model.part_names
+    limbs = [c for r in range(len(parent)) if parent[r] < 0 for c in range(len(parent)) if parent[c] == r]
+    u, P = state.u.clone(), state.P.clone()
+    scorers: dict[int, tuple] = {}
+    for b, st in enumerate(status):
+        if st != "tracked" or not memory.due(b, -1, k):
+            continue
+        s = tracker.sources[b]
+        if s not in scorers:
+            root = tracker.root if tracker.root.dim() == 2 else tracker.root[b]
+            scorers[s] = frame_scorers(tracker.model, tracker.cameras, root, tracker.frame_silhouettes(images, s), S)
+        scorer, hull = scorers[s]
+        q = u[b, D:].detach().cpu().double()
+        before = _excess(scorer.unexplained(q[None].to(u))[0])
+        if before <= S.unexplained:
+            memory.explained(b)
+            continue
+        score = float(scorer.score(q[None].to(u))[0])
+        best = None
+        for p in limbs:
+            res = reacquire_part(scorer, S, q, p, hull=hull)
+            s_new = float(scorer.score(res.q[None].to(u))[0])
+            if best is None or s_new < best[1]:
+                best = (p, s_new, res.q)
+        after = _excess(scorer.unexplained(best[2][None].to(u))[0]) if best is not None else before
+        event = {"frame": k, "reason": "unexplained silhouette", "unexplained": round(before, 4)}
+        if best is not None and best[1] < score and after <= S.unexplained:
+            p, s_new, q_new = best
+            _resume(u, P, P_start, b, limb_dofs(tracker.model, p)[1], q_new, S.start_q_std)  # p: a limb's root
+            memory.explained(b)
+            event.update(part=names[p], event="reacquired", score=round(s_new, 5), unexplained_after=round(after, 4))
+            notes[b].append(f"{names[p]}: searched again, {100 * before:.0f}% of the silhouette was unexplained")
+            if not memory.held(b, p, k):
+                status[b] = "lost"
+                notes[b].append(f"{names[p]}: searched again one frame after its last search")
+        else:
+            status[b] = "lost"
+            tries = memory.failed_again(b, -1)
+            memory.failed(b, -1, k + S.retry_frames * tries)
+            event.update(part=names[best[0]] if best is not None else "", event="search failed", score=round(score, 5))
+            notes[b].append(f"{100 * before:.0f}% of the silhouette unexplained; no limb's search explains it")
+        events[b].append(event)
     return EKFState(u, P), events
 
 

@@ -41,7 +41,7 @@ from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appeara
 from torchtrack.config import TrackerConfig, config_to_dict
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
 from torchtrack.matching import ContourObservations, Matches, contour_measurements, match_points
-from torchtrack.recovery import LossMemory, manage_hypotheses, reacquire
+from torchtrack.recovery import LossMemory, explain, manage_hypotheses, reacquire
 from torchtrack.selection import CameraSelector
 
 __all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state", "PER_BATCH_SETTINGS", "shared_config"]
@@ -563,9 +563,12 @@ class Tracker:
                     )
                 settle = None
             events: list[list[dict]] = [[] for _ in status]
-            if self.config.search.reacquire and "lost" in status:
+            if self.config.search.reacquire and update is not None:
                 with clock("reacquire"):
-                    state, events = reacquire(self, state, P_start, status, support, images, notes, k, memory)
+                    if "lost" in status:
+                        state, events = reacquire(self, state, P_start, status, support, images, notes, k, memory)
+                    state, more = explain(self, state, P_start, status, images, notes, k, memory)
+                    events = [a + m for a, m in zip(events, more)]
             if group is not None:
                 with clock("hypotheses"):
                     state, log_w, best = manage_hypotheses(self, state, log_w, group, P_start, support, images, k)

@@ -113,6 +113,8 @@ class SearchResult:
             searched joints differ from the best's by more than the ambiguity angle), best first.
         alternative_scores: (A,) their scores.
         evaluations: how many candidate poses were scored.
+        part: for a re-acquisition, the part whose subtree's joints the best pose changed (the lost
+            part, or a part above it when the search from there fit better); None for a whole pose.
     """
 
     q: torch.Tensor
@@ -120,6 +122,7 @@ class SearchResult:
     alternatives: torch.Tensor
     alternative_scores: torch.Tensor
     evaluations: int
+    part: int | None = None
 
     @property
     def ambiguous(self) -> bool:
@@ -369,7 +372,12 @@ def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None
             a[dofs] = row
             alternatives.append(a)
     A = torch.stack(alternatives) if alternatives else torch.zeros(0, D, dtype=torch.float64)
-    S = scorer.score(A.to(model.lower)) if len(A) else torch.zeros(0, dtype=torch.float64)
+    S = scorer.score(A.to(model.lower)).double() if len(A) else torch.zeros(0, dtype=torch.float64)
+    if len(S) and float(S.min()) < score:
+        # a runner-up that, among the limbs found after it, fits better than the polished best: it wins
+        i = int(torch.argmin(S))
+        A[i], q = q.clone(), A[i].clone()
+        S[i], score = score, float(S[i])
     close = S <= settings.ambiguity_ratio * score + 1e-9
     A, S = A[close], S[close]
     order = torch.argsort(S)
@@ -401,24 +409,27 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
     # rounded, so that an estimate that differs by float rounding (a batch of another size) searches alike
     q = (q.detach().cpu().double() * 1e5).round() / 1e5
     evals, p = 0, part
-    best_q, score = q, float("inf")
+    best_q, best_p, score = q, part, float("inf")
     while True:
         parts = _subtree(parent, p)
         others = [x for x in range(len(parent)) if x not in parts]
-        pop, _, dofs, n = _search_limb(broad, q, p, parent, own, Backdrop(q, others), settings, gen)
-        evals += n
-        if dofs:
+        # the hull sees where a limb is in depth; the silhouettes, with every other part drawn, see an arm
+        # hidden in a ghost of the hull (the volume before the torso that every camera's silhouette allows)
+        for broad_scorer in dict.fromkeys([broad, scorer]):
+            pop, _, dofs, n = _search_limb(broad_scorer, q, p, parent, own, Backdrop(q, others), settings, gen)
+            evals += n
+            if not dofs:
+                continue
             pop, s, n = _anneal(scorer, pop[0], dofs, parts, Backdrop(q, others), settings, gen,
                                 seeds=pop[:1], spread=0.03)
             evals += n
             if float(s[0]) < score:  # scores of one frame's silhouettes compare across levels
-                best_q, score = pop[0].clone(), float(s[0])
+                best_q, best_p, score = pop[0].clone(), p, float(s[0])
         if parent[p] < 0 or parent[parent[p]] < 0:
             break  # the limb's first part: its parent is a root, whose state is kept
         p = parent[p]
-    q = best_q
-    return SearchResult(q, score, torch.zeros(0, model.n_dof, dtype=torch.float64),
-                        torch.zeros(0, dtype=torch.float64), evals)
+    return SearchResult(best_q, score, torch.zeros(0, model.n_dof, dtype=torch.float64),
+                        torch.zeros(0, dtype=torch.float64), evals, part=best_p)
 
 
 def frame_scorers(model, cameras, root, silhouettes, settings):

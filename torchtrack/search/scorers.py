@@ -184,6 +184,16 @@ class SilhouetteScorer:
         out = [self.score_masks(self.render(q[i:i + chunk], parts, base)) for i in range(0, q.shape[0], chunk)]
         return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
 
+    def unexplained(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, C) fraction of each camera's observed silhouette cells that the model at ``q: (N, D)``
+        does not cover (NaN for a camera without a silhouette). A limb tracked in a wrong place that
+        still lies inside the silhouettes (an arm hidden before the torso) leaves its true image
+        unexplained, which no part's support shows."""
+        m = self.render(q, list(range(len(self.model.part_names))))
+        missed = (self.silhouette[None] & ~m).flatten(2).sum(2).double()
+        frac = missed / self.area.clamp_min(1)
+        return torch.where(self.has_view[None], frac, torch.full_like(frac, float("nan")))
+
     def support(self, q: torch.Tensor) -> torch.Tensor:
         """(N, P) fraction of each part's samples that fall inside the observed silhouettes, over the
         cameras that see one (NaN for a part no such camera images)."""
