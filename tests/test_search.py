@@ -194,3 +194,30 @@ def test_an_arm_blanked_for_frames_is_found_again(tmp_path):
     # found again: within three frames of its return the right fingertip is back on the truth
     errors = [evaluate(src, out, frames=np.array([k])).link("r_fingertip").max_mm for k in range(back, back + 4)]
     assert min(errors) < 20.0, (errors, json.dumps(info["frames"], indent=1))
+
+
+def test_an_arm_hidden_inside_the_silhouettes_is_found(tmp_path):
+    """A left arm started twisted before the torso keeps its support in every camera of a ring, but
+    leaves the true arm's pixels unexplained: it is searched again at once. With the check off it
+    stays wrong."""
+    import tomli_w
+
+    from torchtrack._files import read_toml
+
+    src = synthesize("twoarm", tmp_path / "src", frames=4, size=(320, 240), rig="ring4", seed=2, progress=False)
+    names = read_joints_csv(src / "ground_truth" / "joints.csv").names
+    q = _truth(src)[0].copy()
+    q[names.index("l_shoulder_rot")] += math.radians(58)
+    q[names.index("l_elbow")] += math.radians(104)
+    doc = read_toml(src / "session.toml", ValueError)
+    doc["initial"] = {n: float(v) for n, v in zip(names, q)}
+    (src / "session.toml").write_text(tomli_w.dumps(doc))
+    cfg = QUIET.replace(search={"init": "given"})
+    info = track_sessions([src], [tmp_path / "on"], cfg)[0]
+    found = [e for e in info["losses"] if e.get("reason") == "unexplained silhouette" and e["event"] == "reacquired"]
+    assert found and found[0]["frame"] <= 1 and found[0]["part"] == "l_upper_arm", info["losses"]
+    on = evaluate(src, tmp_path / "on", frames=np.arange(2, 4)).link("l_fingertip")
+    assert on.max_mm < 15.0, on
+    track_sessions([src], [tmp_path / "off"], cfg.replace(search={"unexplained": 1.0}))
+    off = evaluate(src, tmp_path / "off", frames=np.arange(2, 4)).link("l_fingertip")
+    assert off.max_mm > 100.0, off

@@ -17,7 +17,63 @@ import torch
 
 from torchtrack.filter import EKFState
 
-__all__ = ["LossMemory", "reacquire", "explain", "manage_hypotheses"]
+__all__ = ["FrameViews", "LossMemory", "reacquire", "explain", "manage_hypotheses"]
+
+
+class FrameViews:
+    """The search's scorers of one frame's images, built on first use and shared by the recovery steps
+    of that frame: per source, the silhouette scorer of ``[search] max_cells`` (with the scorer of half
+    the cells, which checks what the model leaves unexplained) and the visual hull where at least
+    three cameras see a silhouette."""
+
+    def __init__(self, tracker, images) -> None:
+        self.tracker, self.images = tracker, images
+        self._coarse: dict[int, object] = {}
+        self._scorer: dict[int, object] = {}
+        self._hull: dict[int, object] = {}
+
+    def _root(self, source: int) -> torch.Tensor:
+        t = self.tracker
+        if t.root.dim() == 2:
+            return t.root
+        return t.root[t.sources.index(source)]
+
+    def coarse(self, source: int):
+        """The :class:`~torchtrack.search.SilhouetteScorer` of half the cells of ``source``'s frame."""
+        from torchtrack.search import SilhouetteScorer
+
+        if source not in self._coarse:
+            t, S = self.tracker, self.tracker.config.search
+            self._coarse[source] = SilhouetteScorer(
+                t.model, t.cameras, self._root(source), t.frame_silhouettes(self.images, source),
+                max_cells=max(8, S.max_cells // 2), seed=S.seed, coarse=False)
+        return self._coarse[source]
+
+    def scorer(self, source: int):
+        """The :class:`~torchtrack.search.SilhouetteScorer` of ``source``'s frame."""
+        from torchtrack.search import SilhouetteScorer
+
+        if source not in self._scorer:
+            t, S = self.tracker, self.tracker.config.search
+            self._scorer[source] = SilhouetteScorer(
+                t.model, t.cameras, self._root(source), t.frame_silhouettes(self.images, source),
+                max_cells=S.max_cells, seed=S.seed, coarse=self.coarse(source))
+        return self._scorer[source]
+
+    def hull(self, source: int):
+        """The :class:`~torchtrack.search.HullScorer` of ``source``'s frame, or None (fewer than three
+        views, or a hull too small to score)."""
+        from torchtrack.search import HullScorer
+
+        if source not in self._hull:
+            t, S = self.tracker, self.tracker.config.search
+            hull = None
+            if int(self.scorer(source).has_view.sum()) >= 3:
+                hull = HullScorer(t.model, t.cameras, self._root(source),
+                                  t.frame_silhouettes(self.images, source), seed=S.seed)
+                hull = hull if hull.size >= 8 else None
+            self._hull[source] = hull
+        return self._hull[source]
 
 
 class LossMemory:
@@ -73,8 +129,8 @@ class LossMemory:
         return self._since.pop((b, p), -1)
 
 
-def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], support: torch.Tensor, images,
-              notes, k: int, memory: LossMemory):
+def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], support: torch.Tensor,
+              views: FrameViews, notes, k: int, memory: LossMemory):
     """Search the lost parts of every lost element again in the frame's images
     (:func:`~torchtrack.search.reacquire_part`) and resume tracking them.
 
@@ -92,7 +148,7 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
         the new state and, per element, the events of this frame (``lost``, ``reacquired`` or
         ``search failed``, with the part, the search score and the part's new support).
     """
-    from torchtrack.search import frame_scorers, limb_dofs, part_tree, reacquire_part
+    from torchtrack.search import limb_dofs, part_tree, reacquire_part
 
     S = tracker.config.search
     D = tracker.model.n_dof
@@ -100,7 +156,6 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     names = tracker.model.part_names
     u, P = state.u.clone(), state.P.clone()
     events: list[list[dict]] = [[] for _ in status]
-    scorers: dict[int, tuple] = {}
     for b, st in enumerate(status):
         lost = [p for p in range(len(names)) if bool(support[b, p] < tracker.lost_support[b])]
         for p in [x for x in memory.lost_parts(b) if x not in lost]:
@@ -115,16 +170,11 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
             if not memory.due(b, p, k):
                 remaining.append(p)
                 continue
-            s = tracker.sources[b]
-            if s not in scorers:
-                root = tracker.root if tracker.root.dim() == 2 else tracker.root[b]
-                sils = tracker.frame_silhouettes(images, s)
-                scorers[s] = frame_scorers(tracker.model, tracker.cameras, root, sils, S)
-            scorer, hull = scorers[s]
+            scorer = views.scorer(tracker.sources[b])
             if not bool(scorer.has_view.any()):
                 remaining.append(p)
                 continue
-            res = reacquire_part(scorer, S, u[b, D:], p, hull=hull)
+            res = reacquire_part(scorer, S, u[b, D:], p, hull=views.hull(tracker.sources[b]))
             found = float(scorer.support(res.q[None].to(u))[0, p])
             event = {"frame": k, "part": names[p], "score": round(res.score, 5), "support": round(found, 4)}
             if found >= S.fit_support:
@@ -168,15 +218,15 @@ def _excess(frac: torch.Tensor) -> float:
     return float(f[min(1, len(f) - 1)]) if len(f) else 0.0
 
 
-def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], images, notes, k: int,
+def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], views: FrameViews, notes, k: int,
             memory: LossMemory):
     """Search the limbs of every tracked element whose model leaves part of the silhouettes unexplained.
 
     A limb tracked in a wrong place that still lies inside the observed silhouettes (an arm
     before the torso, where the true arm is beside it) keeps its support, so :func:`reacquire`
     never sees it; the true arm's pixels are left uncovered instead. When more than ``[search]
-    unexplained`` of the silhouette is uncovered (:meth:`SilhouetteScorer.unexplained`, in the
-    second worst camera), every limb (a child part of a root part, with its subtree) is searched
+    unexplained`` of the silhouette is uncovered (:meth:`SilhouetteScorer.unexplained` on the grid of
+    half the cells, in the second worst camera), every limb (a child part of a root part, with its subtree) is searched
     again with the rest of the pose kept (:func:`~torchtrack.search.reacquire_part`), and the pose
     that fits best is taken when it fits better than the estimate and explains the silhouettes.
     Otherwise the element is lost at this frame and the search is tried again after
@@ -186,7 +236,7 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
         the new state and, per element, the events of this frame (``reacquired`` or ``search failed``,
         with ``reason`` ``"unexplained silhouette"``, the limb, the score and the unexplained fraction).
     """
-    from torchtrack.search import frame_scorers, limb_dofs, part_tree, reacquire_part
+    from torchtrack.search import limb_dofs, part_tree, reacquire_part
 
     S = tracker.config.search
     events: list[list[dict]] = [[] for _ in status]
@@ -197,20 +247,15 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
     names = tracker.model.part_names
     limbs = [c for r in range(len(parent)) if parent[r] < 0 for c in range(len(parent)) if parent[c] == r]
     u, P = state.u.clone(), state.P.clone()
-    scorers: dict[int, tuple] = {}
     for b, st in enumerate(status):
         if st != "tracked" or not memory.due(b, -1, k):
             continue
-        s = tracker.sources[b]
-        if s not in scorers:
-            root = tracker.root if tracker.root.dim() == 2 else tracker.root[b]
-            scorers[s] = frame_scorers(tracker.model, tracker.cameras, root, tracker.frame_silhouettes(images, s), S)
-        scorer, hull = scorers[s]
         q = u[b, D:].detach().cpu().double()
-        before = _excess(scorer.unexplained(q[None].to(u))[0])
+        before = _excess(views.coarse(tracker.sources[b]).unexplained(q[None].to(u))[0])
         if before <= S.unexplained:
             memory.explained(b)
             continue
+        scorer, hull = views.scorer(tracker.sources[b]), views.hull(tracker.sources[b])
         score = float(scorer.score(q[None].to(u))[0])
         best = None
         for p in limbs:
@@ -218,7 +263,7 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
             s_new = float(scorer.score(res.q[None].to(u))[0])
             if best is None or s_new < best[1]:
                 best = (p, s_new, res.q)
-        after = _excess(scorer.unexplained(best[2][None].to(u))[0]) if best is not None else before
+        after = _excess(scorer.coarse.unexplained(best[2][None].to(u))[0]) if best is not None else before
         event = {"frame": k, "reason": "unexplained silhouette", "unexplained": round(before, 4)}
         if best is not None and best[1] < score and after <= S.unexplained:
             p, s_new, q_new = best
@@ -240,7 +285,7 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
 
 
 def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torch.Tensor, P_start: torch.Tensor,
-                      support: torch.Tensor, images, k: int):
+                      support: torch.Tensor, views: FrameViews, k: int):
     """Weigh every hypothesis by its silhouette score, merge and prune, and renew the free rows.
 
     A free row becomes a new hypothesis when the best row of its group has a weakly observed
@@ -253,16 +298,14 @@ def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torc
         the new state, the log weights (B,) and the best row of every group (S,).
     """
     from torchtrack.hypotheses import best_rows, merge_and_prune, normalise, reweight
-    from torchtrack.search import SilhouetteScorer, limb_dofs, part_tree
+    from torchtrack.search import limb_dofs, part_tree
 
     H, S = tracker.config.hypotheses, tracker.config.search
     B, D = state.u.shape[0], tracker.model.n_dof
     score = torch.full((B,), float("nan"), dtype=torch.float64)
     for src in sorted(set(tracker.sources)):
         rows = [b for b in range(B) if tracker.sources[b] == src]
-        root = tracker.root if tracker.root.dim() == 2 else tracker.root[rows[0]]
-        scorer = SilhouetteScorer(tracker.model, tracker.cameras, root, tracker.frame_silhouettes(images, src),
-                                  max_cells=S.max_cells, seed=S.seed, coarse=False)
+        scorer = views.scorer(src)
         if bool(scorer.has_view.any()):
             score[rows] = scorer.score(state.q[rows])
     log_w = reweight(log_w, score, group, H.temperature)

@@ -41,7 +41,7 @@ from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appeara
 from torchtrack.config import TrackerConfig, config_to_dict
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
 from torchtrack.matching import ContourObservations, Matches, contour_measurements, match_points
-from torchtrack.recovery import LossMemory, explain, manage_hypotheses, reacquire
+from torchtrack.recovery import FrameViews, LossMemory, explain, manage_hypotheses, reacquire
 from torchtrack.selection import CameraSelector
 
 __all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state", "PER_BATCH_SETTINGS", "shared_config"]
@@ -563,15 +563,16 @@ class Tracker:
                     )
                 settle = None
             events: list[list[dict]] = [[] for _ in status]
+            views = FrameViews(self, images)
             if self.config.search.reacquire and update is not None:
                 with clock("reacquire"):
                     if "lost" in status:
-                        state, events = reacquire(self, state, P_start, status, support, images, notes, k, memory)
-                    state, more = explain(self, state, P_start, status, images, notes, k, memory)
+                        state, events = reacquire(self, state, P_start, status, support, views, notes, k, memory)
+                    state, more = explain(self, state, P_start, status, views, notes, k, memory)
                     events = [a + m for a, m in zip(events, more)]
             if group is not None:
                 with clock("hypotheses"):
-                    state, log_w, best = manage_hypotheses(self, state, log_w, group, P_start, support, images, k)
+                    state, log_w, best = manage_hypotheses(self, state, log_w, group, P_start, support, views, k)
             D = self.model.n_dof
             yield FrameReport(
                 frame=k, q=state.q.clone(), q_std=state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt(),

@@ -61,10 +61,13 @@ class SilhouetteScorer:
         max_cells: the longer side of the largest image in grid cells.
         max_points_per_part: cap on the surface samples of one part.
         seed: seeds the surface sampling.
+        coarse: the scorer of the grid of half the cells (``.coarse``): True builds it, a scorer is
+            taken as it, False makes this scorer its own.
     """
 
     def __init__(self, model, cameras, root, silhouettes, *, max_cells: int = 112,
-                 max_points_per_part: int = 6000, seed: int = 0, coarse: bool = True) -> None:
+                 max_points_per_part: int = 6000, seed: int = 0,
+                 coarse: bool | SilhouetteScorer = True) -> None:
         self.model = model
         self.cameras = cameras.to(device=model.device, dtype=model.dtype)
         self.root = torch.as_tensor(root).to(device=model.device, dtype=model.dtype)
@@ -110,18 +113,20 @@ class SilhouetteScorer:
         self.part_link = model.part_link.tolist()
         self.budget = 1
         #: the same scorer on a grid of half the cells (4x cheaper), for the search's first rounds
-        self.coarse = (
-            SilhouetteScorer(model, cameras, root, silhouettes, max_cells=max(8, max_cells // 2),
-                             max_points_per_part=max_points_per_part, seed=seed, coarse=False)
-            if coarse else self
-        )
+        if isinstance(coarse, SilhouetteScorer):
+            self.coarse = coarse
+        elif coarse:
+            self.coarse = SilhouetteScorer(model, cameras, root, silhouettes, max_cells=max(8, max_cells // 2),
+                                           max_points_per_part=max_points_per_part, seed=seed, coarse=False)
+        else:
+            self.coarse = self
 
     # -- rendering ------------------------------------------------------------------------------
-    def _project(self, q: torch.Tensor, p: int):
+    def _project(self, q: torch.Tensor, p: int, poses: torch.Tensor | None = None):
         """(N, C, M) flat cell index of part ``p``'s samples at ``q: (N, D)`` and whether each lands
-        in the grid."""
+        in the grid; ``poses`` (N, L, 4, 4) are the link poses at ``q`` where the caller has them."""
         with torch.no_grad():
-            T = self.model.link_poses(q, self.root)[:, self.part_link[p]]  # (N, 4, 4)
+            T = (self.model.link_poses(q, self.root) if poses is None else poses)[:, self.part_link[p]]  # (N, 4, 4)
             X = torch.einsum("nij,mj->nmi", T[:, :3, :3], self.points[p]) + T[:, None, :3, 3]
             uv, valid = self.cameras.project(X, return_valid=True)  # (N, C, M, 2), (N, C, M)
         cell = (uv * self.scale).floor().to(device="cpu", dtype=torch.int32)
@@ -135,8 +140,10 @@ class SilhouetteScorer:
         hw = self.h * self.w
         out = torch.zeros(N * C * hw + 1, dtype=torch.bool)  # the last cell takes the samples off the grid
         offset = (torch.arange(N * C, dtype=torch.int64) * hw).view(N, C, 1)
+        with torch.no_grad():
+            poses = self.model.link_poses(q, self.root)
         for p in parts:
-            idx, ok = self._project(q, p)
+            idx, ok = self._project(q, p, poses)
             out[torch.where(ok, idx + offset, N * C * hw)] = True
         return out[:-1].view(N, C, self.h, self.w)
 
@@ -200,8 +207,10 @@ class SilhouetteScorer:
         P, C = len(self.model.part_names), len(self.cameras)
         out = torch.full((q.shape[0], P), float("nan"), dtype=torch.float64)
         sil = self.silhouette.flatten(1)  # (C, h*w)
+        with torch.no_grad():
+            poses = self.model.link_poses(q, self.root)
         for p in range(P):
-            idx, ok = self._project(q, p)
+            idx, ok = self._project(q, p, poses)
             ok &= self.has_view.view(1, C, 1)
             cam = torch.arange(C).view(1, C, 1).expand_as(idx)
             hit = sil[cam, idx.clamp(0, self.h * self.w - 1).long()] & ok
