@@ -130,7 +130,7 @@ class LossMemory:
 
 
 def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], support: torch.Tensor,
-              views: FrameViews, notes, k: int, memory: LossMemory):
+              views: FrameViews, notes, k: int, memory: LossMemory, rows=None):
     """Search the lost parts of every lost element again in the frame's images
     (:func:`~torchtrack.search.reacquire_part`) and resume tracking them.
 
@@ -142,7 +142,9 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     ``[search] start_q_std`` for the joints; an element all of whose lost parts were found is
     tracked again at this frame, unless a part was also re-acquired at the frame before (it was lost
     again at once: the frame still counts as lost).
-    A failed search is tried again ``[search] retry_frames`` later.
+    A failed search is tried again ``[search] retry_frames`` later. Only the elements ``rows`` are
+    searched (default all): with hypotheses, the best of each session; a lost hypothesis beside it
+    loses its weight instead.
 
     Returns:
         the new state and, per element, the events of this frame (``lost``, ``reacquired`` or
@@ -156,7 +158,8 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     names = tracker.model.part_names
     u, P = state.u.clone(), state.P.clone()
     events: list[list[dict]] = [[] for _ in status]
-    for b, st in enumerate(status):
+    for b in range(len(status)) if rows is None else sorted({int(r) for r in rows}):
+        st = status[b]
         lost = [p for p in range(len(names)) if bool(support[b, p] < tracker.lost_support[b])]
         for p in [x for x in memory.lost_parts(b) if x not in lost]:
             memory.found(b, p)  # back inside the silhouettes by itself
@@ -219,7 +222,7 @@ def _excess(frac: torch.Tensor) -> float:
 
 
 def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], views: FrameViews, notes, k: int,
-            memory: LossMemory):
+            memory: LossMemory, rows=None):
     """Search the limbs of every tracked element whose model leaves part of the silhouettes unexplained.
 
     A limb tracked in a wrong place that still lies inside the observed silhouettes (an arm
@@ -229,8 +232,12 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
     half the cells, in the second worst camera), every limb (a child part of a root part, with its subtree) is searched
     again with the rest of the pose kept (:func:`~torchtrack.search.reacquire_part`), and the pose
     that fits best is taken when it fits better than the estimate and explains the silhouettes.
-    Otherwise the element is lost at this frame and the search is tried again after
-    ``[search] retry_frames`` times the number of failures in a row.
+    Otherwise the search is tried again after ``[search] retry_frames`` times the number of failures
+    in a row, and the element keeps its status: the check triggers a search and is no verdict, since
+    a silhouette may hold more than the subject (a shadow, a chair).
+
+    Only the elements ``rows`` are checked (default all): with hypotheses, the best of each session,
+    since the others differ from it on purpose.
 
     Returns:
         the new state and, per element, the events of this frame (``reacquired`` or ``search failed``,
@@ -247,23 +254,32 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
     names = tracker.model.part_names
     limbs = [c for r in range(len(parent)) if parent[r] < 0 for c in range(len(parent)) if parent[c] == r]
     u, P = state.u.clone(), state.P.clone()
-    for b, st in enumerate(status):
-        if st != "tracked" or not memory.due(b, -1, k):
+    done: dict[tuple, tuple] = {}  # rows of one source at one pose (a hypothesis' shadows) are checked once
+    rows = range(len(status)) if rows is None else sorted({int(r) for r in rows})
+    for b in rows:
+        if status[b] != "tracked" or not memory.due(b, -1, k):
             continue
+        src = tracker.sources[b]
         q = u[b, D:].detach().cpu().double()
-        before = _excess(views.coarse(tracker.sources[b]).unexplained(q[None].to(u))[0])
+        key = (src, q.numpy().tobytes())
+        if key not in done:
+            before = _excess(views.coarse(src).unexplained(q[None].to(u))[0])
+            score, best, after = None, None, before
+            if before > S.unexplained:
+                scorer, hull = views.scorer(src), views.hull(src)
+                score = float(scorer.score(q[None].to(u))[0])
+                for p in limbs:
+                    res = reacquire_part(scorer, S, q, p, hull=hull)
+                    s_new = float(scorer.score(res.q[None].to(u))[0])
+                    if best is None or s_new < best[1]:
+                        best = (p, s_new, res.q)
+                if best is not None:
+                    after = _excess(scorer.coarse.unexplained(best[2][None].to(u))[0])
+            done[key] = (before, score, best, after)
+        before, score, best, after = done[key]
         if before <= S.unexplained:
             memory.explained(b)
             continue
-        scorer, hull = views.scorer(tracker.sources[b]), views.hull(tracker.sources[b])
-        score = float(scorer.score(q[None].to(u))[0])
-        best = None
-        for p in limbs:
-            res = reacquire_part(scorer, S, q, p, hull=hull)
-            s_new = float(scorer.score(res.q[None].to(u))[0])
-            if best is None or s_new < best[1]:
-                best = (p, s_new, res.q)
-        after = _excess(scorer.coarse.unexplained(best[2][None].to(u))[0]) if best is not None else before
         event = {"frame": k, "reason": "unexplained silhouette", "unexplained": round(before, 4)}
         if best is not None and best[1] < score and after <= S.unexplained:
             p, s_new, q_new = best
@@ -274,8 +290,7 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
             if not memory.held(b, p, k):
                 status[b] = "lost"
                 notes[b].append(f"{names[p]}: searched again one frame after its last search")
-        else:
-            status[b] = "lost"
+        else:  # the check triggers a search, it is no verdict: a silhouette may hold more than the subject
             tries = memory.failed_again(b, -1)
             memory.failed(b, -1, k + S.retry_frames * tries)
             event.update(part=names[best[0]] if best is not None else "", event="search failed", score=round(score, 5))

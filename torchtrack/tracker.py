@@ -567,8 +567,9 @@ class Tracker:
             if self.config.search.reacquire and update is not None:
                 with clock("reacquire"):
                     if "lost" in status:
-                        state, events = reacquire(self, state, P_start, status, support, views, notes, k, memory)
-                    state, more = explain(self, state, P_start, status, views, notes, k, memory)
+                        state, events = reacquire(self, state, P_start, status, support, views, notes, k, memory,
+                                                  rows=best)
+                    state, more = explain(self, state, P_start, status, views, notes, k, memory, rows=best)
                     events = [a + m for a, m in zip(events, more)]
             if group is not None:
                 with clock("hypotheses"):
