@@ -17,6 +17,7 @@ from torchtrack.model import (
     BodyModel,
     clean_mesh,
     cylinder_mesh,
+    origin_matrix,
     read_urdf,
     rpy_matrix,
     surface_nodes,
@@ -373,14 +374,100 @@ def test_root_transform_convention():
     np.testing.assert_allclose(T[3].numpy(), [0, 0, 0, 1])
 
 
-def test_fk_matches_pytorch_kinematics(tree64):
-    names = tree64.chain.get_joint_parameter_names()
+def reference_link_poses(desc, q: np.ndarray, root: np.ndarray) -> np.ndarray:
+    """The slow, obvious FK: per link, the product of homogeneous matrices from the root, float64.
+
+    ``q: (D,)`` in URDF joint order, ``root: (4, 4)``; returns ``(L, 4, 4)`` in URDF link order.
+    """
+    by_child = {j.child: j for j in desc.joints}
+    col = {n: i for i, n in enumerate(desc.joint_names)}
+    out = []
+    for name in desc.link_names:
+        path = []
+        while name in by_child:
+            path.append(by_child[name])
+            name = by_child[name].parent
+        T = root.copy()
+        for j in reversed(path):
+            M = np.eye(4)
+            if j.is_revolute:
+                M[:3, :3] = Rotation.from_rotvec(np.asarray(j.axis) * q[col[j.name]]).as_matrix()
+            elif j.is_prismatic:
+                M[:3, 3] = np.asarray(j.axis) * q[col[j.name]]
+            T = T @ origin_matrix(j.origin) @ M
+        out.append(T)
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("which", ["tree", "upper_body"])
+def test_fk_matches_homogeneous_matrix_products(tree_path, which):
+    path = tree_path if which == "tree" else UPPER_BODY
+    m64 = BodyModel.from_urdf(path, node_budget=8, dtype=torch.float64)
+    m32 = m64.to(dtype=torch.float32)
+    q = random_q(m64, 4, torch.Generator().manual_seed(3))
+    roots = BodyModel.root_transform(torch.randn(4, 3, dtype=torch.float64), torch.randn(4, 3, dtype=torch.float64))
+    T64, T32 = m64.link_poses(q, root=roots), m32.link_poses(q.float(), root=roots.float())
+    assert T64.dtype == torch.float64 and T32.dtype == torch.float32
+    for b in range(4):
+        ref = torch.as_tensor(reference_link_poses(m64.description, q[b].numpy(), roots[b].numpy()))
+        torch.testing.assert_close(T64[b], ref, rtol=0, atol=1e-12)
+        torch.testing.assert_close(T32[b].double(), ref, rtol=0, atol=2e-6)  # float32 rounding
+
+
+def test_fk_is_evaluated_by_pytorch_kinematics(tree64, monkeypatch):
+    """One call of pk's forward kinematics per evaluation, for the whole tree and batch, in q's dtype."""
+    import pytorch_kinematics as pk
+
+    calls = []
+    fk = pk.Chain.forward_kinematics_tensor
+
+    def counted(chain, th, *args, **kwargs):
+        calls.append((th.shape, th.dtype, chain.dtype))
+        return fk(chain, th, *args, **kwargs)
+
+    monkeypatch.setattr(pk.Chain, "forward_kinematics_tensor", counted)
+    q = random_q(tree64, 5)
+    tree64.nodes_and_jacobian(q)
+    assert calls == [((5, tree64.n_dof), torch.float64, torch.float64)]
+    m32 = tree64.to(dtype=torch.float32)
+    assert m32.chain.dtype == torch.float32 and tree64.chain.dtype == torch.float64
+    calls.clear()
+    T = m32.link_poses(q)  # a float64 q on a float32 model: a float64 chain, cast once and kept
+    assert T.dtype == torch.float64 and calls == [((5, tree64.n_dof), torch.float64, torch.float64)]
+    torch.testing.assert_close(T, tree64.link_poses(q), rtol=0, atol=0)
+
+
+def test_fk_under_autocast(tree_path):
+    model = BodyModel.from_urdf(tree_path, node_budget=8)
+    q = random_q(model, 3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        T = model.link_poses(q)
+    assert T.dtype == torch.float32
+    torch.testing.assert_close(T, model.link_poses(q))
+
+
+def test_fk_matches_pytorch_kinematics_own_urdf_parser(tree64):
+    import pytorch_kinematics as pk
+
+    parsed = pk.build_chain_from_urdf(tree64.description.text).to(dtype=torch.float64)
+    names = parsed.get_joint_parameter_names()
     assert list(names) != list(tree64.joint_names)  # the URDF order differs from the DFS order
     q = random_q(tree64, 6)
-    fk = tree64.chain.forward_kinematics(q[:, [tree64.joint_names.index(n) for n in names]])
+    fk = parsed.forward_kinematics(q[:, [tree64.joint_names.index(n) for n in names]])
     T = tree64.link_poses(q)
     for i, name in enumerate(tree64.link_names):
-        torch.testing.assert_close(T[:, i], fk[name].get_matrix(), rtol=0, atol=1e-6)  # pk rounds to float32
+        torch.testing.assert_close(T[:, i], fk[name].get_matrix(), rtol=0, atol=1e-6)  # its parser rounds to float32
+
+
+def test_a_urdf_that_pytorch_kinematics_reads_differently_is_refused(tree_path, monkeypatch):
+    import pytorch_kinematics as pk
+
+    build = pk.build_chain_from_urdf
+    moved = tree_path.read_text().replace('xyz="0 0 -0.25" rpy="0 0 0.4"', 'xyz="0 0 -0.26" rpy="0 0 0.4"')
+    assert moved != tree_path.read_text()
+    monkeypatch.setattr(pk, "build_chain_from_urdf", lambda text: build(moved.split("?>", 1)[1]))
+    with pytest.raises(ModelError, match="reads the URDF differently: the pose of link 'r_hand' differs"):
+        BodyModel.from_urdf(tree_path, node_budget=8)
 
 
 def test_jacobian_against_jacrev_and_finite_differences(tree64):

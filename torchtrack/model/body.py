@@ -12,11 +12,11 @@ computed analytically from one forward-kinematics pass:
 
 for every joint j on the path from the root to the node's link, zero otherwise.
 
-The URDF tree is parsed by pytorch-kinematics as well, and the two readings are checked
-against each other when the model is built. Forward kinematics runs on the model's own
-tensors (float64-exact joint origins; pytorch-kinematics rounds them to float32), level by
-level through the tree so that the Python work scales with the tree's depth, not with
-the batch or the number of links.
+Forward kinematics and the link transforms are evaluated by pytorch-kinematics for the whole
+tree and the batch, on the model's device and in its dtype (:mod:`torchtrack.model.kinematics`
+adapts the joint order, the free root and the layout); the Jacobians above are formed from
+those link transforms. When the model is built, pytorch-kinematics' own URDF parser reads the
+text too and must agree with the model's reading.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import torch
 import trimesh
 
 from torchtrack.errors import ModelError
+from torchtrack.model.kinematics import TreeKinematics, check_urdf_reading
 from torchtrack.model.tessellation import link_mesh, node_rim_radius, surface_nodes
 from torchtrack.model.urdf import UrdfDescription, origin_matrix, read_urdf
 
@@ -63,14 +64,7 @@ _TENSORS = (
     "part_link",
     "parent_index",
     "ancestry",
-    "_origin_R",
     "_origin_t",
-    "_origin_R_axis",
-    "_axis_skew",
-    "_axis_skew2",
-    "_link_dof",
-    "_link_rev",
-    "_link_pris",
     "_dof_link",
     "_dof_axis",
     "_dof_rev",
@@ -78,9 +72,6 @@ _TENSORS = (
     "_pad_nodes",
     "_pad_normals",
     "_pad_gather",
-    "_level_links",
-    "_level_parent_pos",
-    "_bfs_to_urdf",
 )
 
 
@@ -89,8 +80,8 @@ class BodyModel:
 
     Attributes:
         description: the validated URDF.
-        chain: the ``pytorch_kinematics.Chain`` built from the same text (``None`` for a
-            model without joints), moved with the model.
+        chain: the ``pytorch_kinematics.Chain`` that evaluates the forward kinematics, in the
+            model's dtype on its device (``None`` for a model without joints); moved with the model.
         joint_names: non-fixed joints in URDF order; ``q``'s columns.
         link_names: every link in URDF order; ``link_poses``' second axis.
         part_names: links with visual geometry, URDF order.
@@ -139,10 +130,7 @@ class BodyModel:
         # -- the tree, in URDF order -------------------------------------------------------
         parent = np.full(L, -1, dtype=np.int64)
         origin = np.tile(np.eye(4), (L, 1, 1))
-        axis = np.zeros((L, 3))
         link_dof = np.full(L, -1, dtype=np.int64)
-        link_rev = np.zeros(L, dtype=bool)
-        link_pris = np.zeros(L, dtype=bool)
         dof_link = np.zeros(D, dtype=np.int64)
         dof_axis = np.zeros((D, 3))
         dof_rev = np.zeros(D, dtype=bool)
@@ -154,33 +142,22 @@ class BodyModel:
             if joint.is_fixed:
                 continue
             j = dof_idx[joint.name]
-            axis[c] = joint.axis
             link_dof[c] = j
-            link_rev[c] = joint.is_revolute
-            link_pris[c] = joint.is_prismatic
             dof_link[j] = c
             dof_axis[j] = joint.axis
             dof_rev[j] = joint.is_revolute
             lower[j], upper[j] = joint.lower, joint.upper
-        depth = np.zeros(L, dtype=np.int64)
         ancestry = np.zeros((D, L), dtype=bool)
         for lk in range(L):  # load time only
-            a, d = lk, 0
+            a = lk
             while a >= 0:
                 if link_dof[a] >= 0:
                     ancestry[link_dof[a], lk] = True
-                a, d = parent[a], d + 1
-            depth[lk] = d - 1
-        levels = [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
-        bfs = np.concatenate(levels)
-        pos_in_bfs = np.empty(L, dtype=np.int64)
-        pos_in_bfs[bfs] = np.arange(L)
-        level_parent_pos = [
-            pos_in_bfs[parent[lv]] if k > 0 else np.zeros(0, np.int64) for k, lv in enumerate(levels)
-        ]
+                a = parent[a]
 
-        chain = self._build_chain(desc, parent, origin, axis, link_dof)
-        self.chain = None if chain is None else chain.to(dtype=self.dtype, device=self.device)
+        self._kin = TreeKinematics(desc, dtype=self.dtype, device=self.device)
+        check_urdf_reading(desc, self._kin.chain64)
+        self.chain = self._kin.chain
 
         # -- parts and nodes -----------------------------------------------------------------
         self.part_meshes: dict[str, trimesh.Trimesh] = {}
@@ -227,12 +204,7 @@ class BodyModel:
         self.part_link = t(part_link_np, torch.long)
         self.parent_index = t(parent, torch.long)
         self.ancestry = t(ancestry, torch.bool)
-        self._origin_R, self._origin_t = t(origin[:, :3, :3]), t(origin[:, :3, 3])
-        self._origin_R_axis = t(np.einsum("lij,lj->li", origin[:, :3, :3], axis))
-        K = np.array([[[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]] for a in axis]).reshape(L, 3, 3)
-        self._axis_skew, self._axis_skew2 = t(K), t(K @ K)
-        self._link_dof = t(np.maximum(link_dof, 0), torch.long)
-        self._link_rev, self._link_pris = t(link_rev), t(link_pris)
+        self._origin_t = t(origin[:, :3, 3])  # joint origins (the pose search sizes its steps by them)
         self._dof_link, self._dof_axis, self._dof_rev = (
             t(dof_link, torch.long),
             t(dof_axis),
@@ -242,9 +214,6 @@ class BodyModel:
         self._padded = P * M != len(nodes_np)
         self._pad_nodes, self._pad_normals = t(pad_nodes), t(pad_normals)
         self._pad_gather = t(pad_gather, torch.long)
-        self._level_links = [t(lv, torch.long) for lv in levels]
-        self._level_parent_pos = [t(pp, torch.long) for pp in level_parent_pos]
-        self._bfs_to_urdf = t(pos_in_bfs, torch.long)
 
     # ------------------------------------------------------------------------------------
     @classmethod
@@ -279,46 +248,6 @@ class BodyModel:
     def _t(self, a, dtype: torch.dtype | None = None) -> torch.Tensor:
         return torch.as_tensor(np.asarray(a), device=self.device).to(self.dtype if dtype is None else dtype)
 
-    @staticmethod
-    def _build_chain(desc: UrdfDescription, parent, origin, axis, link_dof):
-        """Parse the URDF text with pytorch-kinematics and check it reads the tree as we do."""
-        if not desc.joints:
-            return None
-        import pytorch_kinematics as pk
-
-        try:
-            chain = pk.build_chain_from_urdf(desc.text)
-        except Exception as exc:  # the third-party parser raises anything
-            raise ModelError(
-                desc.path, f"pytorch-kinematics cannot read the URDF ({type(exc).__name__}: {exc})"
-            ) from None
-        chain = chain.to(dtype=torch.float64)
-        names = desc.link_names
-        idx = {n: i for i, n in enumerate(names)}
-        pk_names = [chain.idx_to_frame[i] for i in range(len(chain.idx_to_frame))]
-        problem = None
-        if sorted(pk_names) != sorted(names):
-            problem = "its links differ"
-        else:
-            offsets = chain._static_offsets.numpy()
-            parents = chain._direct_parent_idx.numpy()
-            for f, name in enumerate(pk_names):
-                lk = idx[name]
-                pk_parent = -1 if parents[f] < 0 else idx[pk_names[parents[f]]]
-                if pk_parent != parent[lk]:
-                    problem = f"the parent of link {name!r} differs"
-                elif not np.allclose(offsets[f], origin[lk], atol=1e-5):
-                    problem = f"the joint origin of link {name!r} differs"
-                elif link_dof[lk] >= 0 and not np.allclose(
-                    chain.axes[chain.joint_indices[f]].numpy(), axis[lk], atol=1e-6
-                ):
-                    problem = f"the joint axis of link {name!r} differs"
-                if problem:
-                    break
-        if problem:
-            raise ModelError(desc.path, f"pytorch-kinematics reads the URDF differently: {problem}")
-        return chain
-
     # ------------------------------------------------------------------------------------
     def to(self, device: str | torch.device | None = None, dtype: torch.dtype | None = None) -> BodyModel:
         """A copy of the model with its tensors (and chain) on ``device`` in ``dtype``."""
@@ -329,14 +258,12 @@ class BodyModel:
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {new.dtype}")
         for name in _TENSORS:
             value = getattr(self, name)
-            if isinstance(value, list):
-                setattr(new, name, [v.to(new.device) for v in value])
-            elif value.is_floating_point():
+            if value.is_floating_point():
                 setattr(new, name, value.to(device=new.device, dtype=new.dtype))
             else:
                 setattr(new, name, value.to(new.device))
-        if self.chain is not None:
-            new.chain = copy.deepcopy(self.chain).to(dtype=new.dtype, device=new.device)
+        new._kin = self._kin.to(new.dtype, new.device)
+        new.chain = new._kin.chain
         return new
 
     def link_index(self, name: str) -> int:
@@ -431,34 +358,8 @@ class BodyModel:
 
     def _kinematics(self, q: torch.Tensor, root: torch.Tensor | None):
         """World rotations ``(B, L, 3, 3)`` and translations ``(B, L, 3)`` of every link, URDF order."""
-        B = q.shape[0]
-        b = lambda n: self._buf(n, q)  # noqa: E731
-        L = len(self.link_names)
-        if self.n_dof:
-            ql = q[:, self._link_dof.to(q.device)]  # (B, L)
-        else:
-            ql = q.new_zeros(B, L)
-        theta = ql * b("_link_rev")
-        d = ql * b("_link_pris")
-        s, c = torch.sin(theta)[..., None, None], (1.0 - torch.cos(theta))[..., None, None]
-        eye = torch.eye(3, dtype=q.dtype, device=q.device)
-        R_joint = eye + s * b("_axis_skew") + c * b("_axis_skew2")  # (B, L, 3, 3)
-        R_local = b("_origin_R") @ R_joint
-        t_local = b("_origin_t") + b("_origin_R_axis") * d[..., None]
-        levels = [lv.to(q.device) for lv in self._level_links]
-        if root is None:
-            R = eye.expand(B, 1, 3, 3)
-            t = q.new_zeros(B, 1, 3)
-        else:
-            R = root[:, None, :3, :3].expand(B, 1, 3, 3)
-            t = root[:, None, :3, 3].expand(B, 1, 3)
-        for lv, pp in zip(levels[1:], self._level_parent_pos[1:]):
-            pp = pp.to(q.device)
-            Rp, tp = R[:, pp], t[:, pp]
-            R = torch.cat([R, Rp @ R_local[:, lv]], dim=1)
-            t = torch.cat([t, (Rp @ t_local[:, lv, :, None])[..., 0] + tp], dim=1)
-        perm = self._bfs_to_urdf.to(q.device)
-        return R[:, perm], t[:, perm]
+        T = self._kin(q, root)
+        return T[..., :3, :3], T[..., :3, 3]
 
     def _unpad(self, y: torch.Tensor) -> torch.Tensor:
         """``(B, P, M, *)`` padded per part to ``(B, N, *)`` (a free reshape when no part is padded)."""
@@ -525,11 +426,7 @@ class BodyModel:
             ``(B, L, 4, 4)`` in ``link_names`` order.
         """
         q, lead, root = self._prepare(q, root)
-        R, t = self._kinematics(q, root)
-        top = torch.cat([R, t[..., None]], dim=-1)
-        bottom = torch.zeros_like(top[..., :1, :])
-        bottom[..., 0, 3] = 1.0
-        (T,) = self._restore(lead, torch.cat([top, bottom], dim=-2))
+        (T,) = self._restore(lead, self._kin(q, root))
         return T
 
     def nodes(self, q: torch.Tensor, root: torch.Tensor | None = None):
