@@ -7,7 +7,7 @@ visibility index with respect to the posed vertices). Prints milliseconds per ca
 fine raster at the same sigma (coarse rasters use ``sigma >= 0.5 / scale`` pixels), and peak
 memory (CUDA: allocator peak per configuration; CPU: process peak RSS).
 
-Then the hard part-box raster of the tracker's selection path (``bbox_visibility``, ``--grids``
+Then the hard part-box raster of the tracker's selection (``part_box_visibility``, ``--grids``
 samples per side of each part's box, no gradient), at every size: ms per call and its agreement with
 the fine soft raster at ``sigma = 0.05`` px (nearly hard), over ``--poses`` random poses (seeded)
 and the three cameras, for the parts of at least ``--min-area`` pixels: max and mean ``|VI - fine VI|``.
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     from torchtrack import assets
     from torchtrack.camera import Cameras
     from torchtrack.model import BodyModel
-    from torchtrack.raster import bbox_visibility, part_meshes_tensors, posed_vertices, soft_visibility
+    from torchtrack.raster import part_box_visibility, part_meshes_tensors, posed_vertices, soft_visibility
 
     dev = torch.device(args.device)
     dt = getattr(torch, args.dtype)
@@ -121,11 +121,11 @@ def main(argv=None) -> int:
             for _ in range(args.repeat + 1):
                 sync()
                 t0 = time.perf_counter()
-                r = bbox_visibility(Xc, meshes.faces, meshes.face_part, cams, n_parts=meshes.n_parts, grid=G)
+                r = part_box_visibility(Xc, meshes.faces, meshes.face_part, cams, n_parts=meshes.n_parts, grid=G)
                 sync()
                 times.append(1e3 * (time.perf_counter() - t0))
             ms = statistics.median(times[1:])
-            rb = bbox_visibility(Xr, meshes.faces, meshes.face_part, cams, n_parts=meshes.n_parts, grid=G)
+            rb = part_box_visibility(Xr, meshes.faces, meshes.face_part, cams, n_parts=meshes.n_parts, grid=G)
             err = (rb.index - fine.index).abs()[seen]
             print(f"{W}x{H} part-box grid {G:<3} (hard, no grad) {ms:9.2f} ms  |VI - fine VI (sigma 0.05)| over "
                   f"{int(seen.sum())} part views of {len(q_rand)} poses: max {float(err.max()):.4f} "

@@ -6,7 +6,7 @@ the subject's front (+x, theta = -90 deg on the subject's right), ``phi`` the el
 horizontal plane. For every direction:
 
 * the visibility index of ``--part`` (visible over unoccluded projected area) from the part-box
-  raster the tracker's active selection uses (:func:`torchtrack.raster.bbox_visibility`), in a
+  raster the tracker's selection uses (:func:`torchtrack.raster.part_box_visibility`), in a
   fixed pose (``--pose``);
 * the observability index of a predicted motion of that part: a step of ``--step`` radians of
   ``--joint`` (default a small shoulder flexion), from the contours of the synthesised appearance
@@ -58,7 +58,7 @@ def sphere_cameras(centre: torch.Tensor, theta: np.ndarray, phi: np.ndarray, rad
 def index_maps(model, q, dq, part: int, cams, *, grid: int, chunk: int) -> tuple[np.ndarray, np.ndarray]:
     """(C,) visibility index of ``part`` at ``q`` and observability index of the motion ``q -> q + dq``."""
     from torchtrack.appearance import synthesize_appearance
-    from torchtrack.raster import model_visibility, part_meshes_tensors
+    from torchtrack.raster import model_part_box_visibility, part_meshes_tensors
     from torchtrack.selection import motion_observability
 
     meshes = part_meshes_tensors(model, 1000)
@@ -67,7 +67,7 @@ def index_maps(model, q, dq, part: int, cams, *, grid: int, chunk: int) -> tuple
     with torch.no_grad():
         for i in range(0, len(cams), chunk):
             sub = cams.subset(list(range(i, min(i + chunk, len(cams)))))
-            vis.append(model_visibility(model, sub, q, meshes=meshes, grid=grid).index[0, :, part])
+            vis.append(model_part_box_visibility(model, sub, q, meshes=meshes, grid=grid).index[0, :, part])
             a0 = synthesize_appearance(model, sub, q)
             a1 = synthesize_appearance(model, sub, q + dq)
             obs.append(motion_observability(a0, a1, model.node_part, P)[0, :, part])

@@ -1,4 +1,5 @@
-"""Soft rasteriser and visibility index against ray casting (trimesh + embree) and brute force."""
+"""Both rasterisers of the visibility index (the soft one and the tracker's part-box raster) against ray
+casting (trimesh + embree) and brute force."""
 
 from __future__ import annotations
 
@@ -10,9 +11,10 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from torchtrack.camera import Cameras
 from torchtrack.raster import (
-    RasterSettings,
-    bbox_visibility,
-    model_visibility,
+    SoftRasterSettings,
+    model_part_box_visibility,
+    model_soft_visibility,
+    part_box_visibility,
     part_meshes_tensors,
     soft_visibility,
     triangle_signed_distance,
@@ -170,7 +172,7 @@ def test_gradcheck_small_scene(gamma):
     assert torch.autograd.gradcheck(vi, (v.clone().requires_grad_(True),), eps=1e-6, atol=1e-5)
 
 
-def test_model_visibility_matches_ray_casting():
+def test_model_soft_visibility_matches_ray_casting():
     from torchtrack import assets
     from torchtrack.model import BodyModel
 
@@ -182,7 +184,7 @@ def test_model_visibility_matches_ray_casting():
     cams = Cameras.look_at(["a", "b"], eyes, centre.expand(2, 3), up=torch.tensor([0.0, 0, 1], dtype=F64),
                            size=(64, 64), focal=60.0)  # fmt: skip
     q = torch.zeros(1, model.n_dof, dtype=F64)
-    r = model_visibility(model, cams, q, meshes=meshes, settings=RasterSettings(sigma_px=0.05))
+    r = model_soft_visibility(model, cams, q, meshes=meshes, settings=SoftRasterSettings(sigma_px=0.05))
     P = len(model.part_names)
     assert r.index.shape == (1, 2, P)
     T = model.link_poses(q)[0]
@@ -229,7 +231,7 @@ def test_per_part_lists_match_concatenated():
     assert 0.1 < float(whole.index[0, 0, 1]) < 0.95
 
 
-def test_model_visibility_gradient_in_q_is_finite_float32():
+def test_model_soft_visibility_gradient_in_q_is_finite_float32():
     from torchtrack import assets
     from torchtrack.model import BodyModel
 
@@ -239,35 +241,35 @@ def test_model_visibility_gradient_in_q_is_finite_float32():
     cams = Cameras.look_at(["a"], centre[None] + torch.tensor([[0.4, -2.5, 0.2]]), centre[None],
                            up=torch.tensor([0.0, 0, 1]), size=(64, 48), focal=50.0, dtype=torch.float32)  # fmt: skip
     q = (0.3 * torch.ones(2, model.n_dof)).requires_grad_(True)
-    r = model_visibility(model, cams, q, meshes=meshes, settings=RasterSettings(sigma_px=1.0, gamma=0.01))
+    r = model_soft_visibility(model, cams, q, meshes=meshes, settings=SoftRasterSettings(sigma_px=1.0, gamma=0.01))
     assert r.index.shape == (2, 1, len(model.part_names))
     r.index.sum().backward()
     assert torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0
 
 
 # ---------------------------------------------------------------------------------------------
-# The hard part-box raster of the selection path (bbox_visibility).
+# The tracker's hard part-box raster (part_box_visibility).
 
 
 @pytest.mark.parametrize("cx", [47.5, 12.0])  # 12: the near sphere is cut by the image's left edge
-def test_bbox_raster_two_spheres_match_ray_casting(cx):
+def test_part_box_raster_two_spheres_match_ray_casting(cx):
     v, f, fp = _spheres()
     K = np.array([[120.0, 0, cx], [0, 120, 47.5], [0, 0, 1]])
     size = (96, 96)
     area, _, vi = _raycast_vi(v, f, fp, K, size, 2)
     assert 0.1 < vi[1] < 0.8 and vi[0] == 1.0
-    r = bbox_visibility(torch.tensor(v)[None, None], torch.tensor(f), torch.tensor(fp), torch.tensor(K)[None],
+    r = part_box_visibility(torch.tensor(v)[None, None], torch.tensor(f), torch.tensor(fp), torch.tensor(K)[None],
                         size=size, grid=48)  # fmt: skip
     np.testing.assert_allclose(r.index[0, 0].numpy(), vi, atol=0.02)
     np.testing.assert_allclose(r.area[0, 0].numpy(), area, rtol=0.03)
     assert not r.index.requires_grad
 
 
-def test_bbox_raster_arm_in_front_of_torso_matches_ray_casting():
+def test_part_box_raster_arm_in_front_of_torso_matches_ray_casting():
     v, f, fp = _arm_torso_world()
     cams = _rig()
     Xc = cams.world_to_camera(torch.tensor(v)[None])
-    r = bbox_visibility(Xc, torch.tensor(f), torch.tensor(fp), cams, grid=32)
+    r = part_box_visibility(Xc, torch.tensor(f), torch.tensor(fp), cams, grid=32)
     for c in range(len(cams)):
         area, _, vi = _raycast_vi(Xc[0, c].numpy(), f, fp, cams.K[c].numpy(), tuple(cams.sizes[c].tolist()), 2)
         assert vi[0] < 0.97 and vi[1] == 1.0
@@ -275,7 +277,7 @@ def test_bbox_raster_arm_in_front_of_torso_matches_ray_casting():
         np.testing.assert_allclose(r.area[0, c].numpy(), area, rtol=0.05)
 
 
-def test_bbox_raster_agrees_with_the_fine_soft_raster_on_the_body_model():
+def test_part_box_raster_agrees_with_the_fine_soft_raster_on_the_body_model():
     """The coarse (32 x 32 samples per part box) hard index against the full-resolution soft one at
     sigma = 0.05 px, six views of three poses of the upper body at 320x240; and a batch equals its
     elements."""
@@ -295,26 +297,26 @@ def test_bbox_raster_agrees_with_the_fine_soft_raster_on_the_body_model():
     up = torch.tensor([[0.0, 0, 1]] * 2 + [[1.0, 0, 0]] + [[0.0, 0, 1]] * 3, dtype=F64)
     cams = Cameras.look_at([f"c{i}" for i in range(6)], centre + 2.5 * d, centre.expand(6, 3), up=up,
                            size=(320, 240), focal=300.0)  # fmt: skip
-    fine = model_visibility(model, cams, q, meshes=meshes, settings=RasterSettings(sigma_px=0.05))
-    coarse = model_visibility(model, cams, q, meshes=meshes, grid=32)
+    fine = model_soft_visibility(model, cams, q, meshes=meshes, settings=SoftRasterSettings(sigma_px=0.05))
+    coarse = model_part_box_visibility(model, cams, q, meshes=meshes, grid=32)
     seen = fine.area > 120  # below, the fine raster's own pixel quantisation reaches a few hundredths
     err = (coarse.index - fine.index).abs()[seen]
     assert seen.sum() > 80 and float(err.max()) < 0.03 and float(err.mean()) < 0.01
     assert ((fine.index[seen] < 0.9) & (fine.index[seen] > 0.1)).sum() >= 10  # real occlusions among them
     torch.testing.assert_close(coarse.area[seen], fine.area[seen], rtol=0.05, atol=0)
-    one = model_visibility(model, cams, q[1:2], meshes=meshes, grid=32)
+    one = model_part_box_visibility(model, cams, q[1:2], meshes=meshes, grid=32)
     torch.testing.assert_close(one.index, coarse.index[1:2])
 
 
-def test_bbox_raster_bad_inputs_and_empty():
+def test_part_box_raster_bad_inputs_and_empty():
     K = torch.eye(3, dtype=F64)[None]
     with pytest.raises(ValueError):
-        bbox_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.zeros(1), K, size=(4, 4), grid=0)
+        part_box_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.zeros(1), K, size=(4, 4), grid=0)
     with pytest.raises(ValueError):
-        bbox_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.zeros(1), K)  # no size
+        part_box_visibility(torch.zeros(1, 1, 3, 3), torch.tensor([[0, 1, 2]]), torch.zeros(1), K)  # no size
     behind = torch.tensor([[[[-1.0, -1, -4], [1, -1, -4], [0, 1, -4]]]], dtype=F64)
-    r = bbox_visibility(behind, torch.tensor([[0, 2, 1]]), torch.tensor([0]), K, size=(8, 8), n_parts=2)
+    r = part_box_visibility(behind, torch.tensor([[0, 2, 1]]), torch.tensor([0]), K, size=(8, 8), n_parts=2)
     assert r.index.shape == (1, 1, 2) and (r.area == 0).all() and (r.index == 0).all()
-    empty = bbox_visibility(torch.ones(2, 1, 3, 3, dtype=F64), torch.zeros(0, 3), torch.zeros(0), K, size=(4, 4),
+    empty = part_box_visibility(torch.ones(2, 1, 3, 3, dtype=F64), torch.zeros(0, 3), torch.zeros(0), K, size=(4, 4),
                             n_parts=2)  # fmt: skip
     assert empty.index.shape == (2, 1, 2) and (empty.index == 0).all()

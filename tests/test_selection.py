@@ -47,9 +47,9 @@ def test_camera_that_sees_nothing_of_a_part_is_not_selected(scene, method):
     ball = model.part_names.index("ball")
     settings = SelectionSettings(method=method)
     if method == "active":
-        from torchtrack.raster import RasterSettings, model_visibility
+        from torchtrack.raster import SoftRasterSettings, model_soft_visibility
 
-        vi = model_visibility(model, cams, q, settings=RasterSettings(sigma_px=0.5)).index
+        vi = model_soft_visibility(model, cams, q, settings=SoftRasterSettings(sigma_px=0.5)).index
         assert float(vi[0, 0, ball]) < 0.05 and float(vi[0, 1, ball]) > 0.9
         mask = select_cameras(app, settings, visibility=vi)
         # the tracker's path: the part-box raster, then the observability of the predicted motion

@@ -7,7 +7,7 @@ The selection is a pluggable step. The built-in policies:
   index at least ``min_visibility``), at most ``max_cameras`` of them, the most visible first;
 * ``"active"``: the paper's ordering phase. A part is visible from a camera when its visibility
   index (visible over unoccluded projected area, from the hard part-box raster
-  :func:`~torchtrack.raster.bbox_visibility`) is at least ``min_visibility``; the visible cameras
+  :func:`~torchtrack.raster.part_box.part_box_visibility`) is at least ``min_visibility``; the visible cameras
   are ordered by the observability index of the part's predicted motion (the area swept between its
   current and predicted occluding contours, :mod:`torchtrack.observability`) and the best
   ``max_cameras`` are used. With ``min_observability`` > 0, a visible camera whose view of the
@@ -150,7 +150,7 @@ class CameraSelector:
     """SelectCameras for one model and rig, with what it keeps between frames.
 
     ``"active"`` computes the visibility index with the hard part-box raster
-    (:func:`~torchtrack.raster.bbox_visibility`: ``grid x grid`` samples over each part's projected
+    (:func:`~torchtrack.raster.part_box.part_box_visibility`: ``grid x grid`` samples over each part's projected
     box, on meshes decimated to ``max_faces_per_part``, built once) and the observability index of
     the motion from the last updated state's appearance to the predicted one, on part outlines
     thinned to ``bins`` angular sectors. ``"visible"`` and ``"all"`` use the appearance's node-count
@@ -195,19 +195,18 @@ class CameraSelector:
 
     @property
     def meshes(self):
-        """The decimated part meshes (:class:`~torchtrack.raster.PartMeshes`), built on first use."""
+        """The decimated part meshes (:class:`~torchtrack.raster.meshes.PartMeshes`), built on first use."""
         if self._meshes is None:
-            from torchtrack.raster import part_meshes_tensors
+            from torchtrack.raster.meshes import part_meshes_tensors
 
             self._meshes = part_meshes_tensors(self.model, self.max_faces_per_part)
         return self._meshes
 
     def visibility(self, q: torch.Tensor) -> torch.Tensor:
         """(B, C, P) visibility indices of the model posed at ``q: (B, D)`` (part-box raster)."""
-        from torchtrack.raster import model_visibility
+        from torchtrack.raster.part_box import model_part_box_visibility
 
-        with torch.no_grad():
-            r = model_visibility(self.model, self.cameras, q, self.root, meshes=self.meshes, grid=self.grid)
+        r = model_part_box_visibility(self.model, self.cameras, q, self.root, meshes=self.meshes, grid=self.grid)
         return r.index.to(q.dtype)
 
     def __call__(self, predicted, q: torch.Tensor, current=None):
