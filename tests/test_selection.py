@@ -39,46 +39,44 @@ def scene(tmp_path_factory):
     return model, cams
 
 
-@pytest.mark.parametrize("method", ["visible", "active"])
+@pytest.mark.parametrize("method", ["visible", "active", "all"])
 def test_camera_that_sees_nothing_of_a_part_is_not_selected(scene, method):
+    """Every method takes its visibility index from the part-box raster, the tracker's only one."""
     model, cams = scene
     q = torch.zeros(1, 1, dtype=torch.float64)
     app = synthesize_appearance(model, cams, q)
     ball = model.part_names.index("ball")
     settings = SelectionSettings(method=method)
-    if method == "active":
-        from torchtrack.raster import SoftRasterSettings, model_soft_visibility
+    from torchtrack.raster import SoftRasterSettings, model_part_box_visibility, model_soft_visibility
 
-        vi = model_soft_visibility(model, cams, q, settings=SoftRasterSettings(sigma_px=0.5)).index
-        assert float(vi[0, 0, ball]) < 0.05 and float(vi[0, 1, ball]) > 0.9
-        mask = select_cameras(app, settings, visibility=vi)
-        # the tracker's path: the part-box raster, then the observability of the predicted motion
-        selector = CameraSelector(model, cams, settings, torch.eye(4, dtype=torch.float64))
-        mask2, vi2, oi2 = selector(app, q)
-        assert oi2 is None  # no current contour on the first frame
-        torch.testing.assert_close(vi2, vi, atol=0.03, rtol=0)
-        assert torch.equal(mask2, mask)
+    soft = model_soft_visibility(model, cams, q, settings=SoftRasterSettings(sigma_px=0.5)).index
+    assert float(soft[0, 0, ball]) < 0.05 and float(soft[0, 1, ball]) > 0.9
+    selector = CameraSelector(model, cams, settings, torch.eye(4, dtype=torch.float64))
+    mask, vi, oi = selector(app, q)
+    assert oi is None  # "active": no current contour on the first frame; the others have none
+    part_box = model_part_box_visibility(model, cams, q, meshes=selector.meshes, grid=settings.raster_grid).index
+    assert torch.equal(vi, part_box)
+    torch.testing.assert_close(vi, soft, atol=0.03, rtol=0)
+    if method == "all":
+        assert bool(mask.all())
+        return
+    assert torch.equal(mask, select_cameras(vi, settings))
+    assert not bool(mask[0, 0, ball]) and bool(mask[0, 1, ball])
+    assert bool(mask[0, :, model.part_names.index("torso")].all())
+    if method == "active":  # the tracker's path: the part-box raster, then the observability of the predicted motion
         q1 = q + 0.02
         app1 = synthesize_appearance(model, cams, q1)
         mask3, _, oi3 = selector(app1, q1, app)
         assert oi3.shape == (1, 2, 2) and float(oi3[0, 1, ball]) > 0
         assert not bool(mask3[0, 0, ball]) and bool(mask3[0, 1, ball])
-    else:
-        assert float(app.part_visibility[0, 0, ball]) < 0.05
-        mask = select_cameras(app, settings)
-    assert not bool(mask[0, 0, ball]) and bool(mask[0, 1, ball])
-    assert bool(mask[0, :, model.part_names.index("torso")].all())
 
 
 def test_active_selection_orders_by_observability():
-    class App:
-        part_visibility = torch.ones(1, 3, 1)
-
     oi = torch.tensor([[[5.0], [50.0], [20.0]]])  # camera 1 shows the motion best, then camera 2
-    mask = select_cameras(App(), SelectionSettings(method="active", max_cameras=2), observability=oi)
+    mask = select_cameras(torch.ones(1, 3, 1), SelectionSettings(method="active", max_cameras=2), observability=oi)
     assert mask[0, :, 0].tolist() == [False, True, True]
     vi = torch.tensor([[[1.0], [0.1], [1.0]]])  # ... but camera 1 does not see the part
-    mask = select_cameras(App(), SelectionSettings(method="active", max_cameras=2), visibility=vi, observability=oi)
+    mask = select_cameras(vi, SelectionSettings(method="active", max_cameras=2), observability=oi)
     assert mask[0, :, 0].tolist() == [True, False, True]
 
 
@@ -99,27 +97,27 @@ def test_visible_cameras_are_ordered_by_observability_and_degenerate_views_dropp
     oi = torch.tensor([[[30.0, 5.0], [90.0, 0.3], [60.0, 2.0], [2.0, 50.0]]])
     s = SelectionSettings(method="active", max_cameras=8)
     # every visible camera: the ordering only matters with fewer than C allowed
-    assert select_cameras(None, s, visibility=vi, observability=oi)[0].T.tolist() == [
+    assert select_cameras(vi, s, observability=oi)[0].T.tolist() == [
         [True, False, True, True], [True, True, True, False]]  # fmt: skip
     s2 = SelectionSettings(method="active", max_cameras=2)
-    assert select_cameras(None, s2, visibility=vi, observability=oi)[0].T.tolist() == [
+    assert select_cameras(vi, s2, observability=oi)[0].T.tolist() == [
         [True, False, True, False], [True, False, True, False]]  # fmt: skip
     # a visible camera whose view of the predicted motion is degenerate (below 10 % of the best),
     # beyond the two most observant ones
-    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.1, keep_observant=2)
+    m = select_cameras(vi, s, observability=oi, min_observability=0.1, keep_observant=2)
     assert m[0].T.tolist() == [[True, False, True, False], [True, False, True, False]]
-    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.9, keep_observant=2)
+    m = select_cameras(vi, s, observability=oi, min_observability=0.9, keep_observant=2)
     assert m[0].T.tolist() == [[True, False, True, False], [True, False, True, False]]
-    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.9, keep_observant=1)
+    m = select_cameras(vi, s, observability=oi, min_observability=0.9, keep_observant=1)
     assert m[0].T.tolist() == [[False, False, True, False], [True, False, False, False]]
     # by default three cameras are kept: with three visible, nothing is degenerate
-    m = select_cameras(None, s, visibility=vi, observability=oi, min_observability=0.9)
+    m = select_cameras(vi, s, observability=oi, min_observability=0.9)
     assert torch.equal(m, vi >= 0.2)
     # "visible" orders by visibility and ignores the observability
     s3 = SelectionSettings(method="visible", max_cameras=2)
-    assert select_cameras(None, s3, visibility=vi, observability=oi)[0, :, 0].tolist() == [True, False, True, False]
+    assert select_cameras(vi, s3, observability=oi)[0, :, 0].tolist() == [True, False, True, False]
     # no motion at all: nothing is degenerate relative to anything, every visible camera stays
-    m0 = select_cameras(None, s, visibility=vi, observability=torch.zeros_like(oi), min_observability=0.1)
+    m0 = select_cameras(vi, s, observability=torch.zeros_like(oi), min_observability=0.1)
     assert torch.equal(m0, vi >= 0.2)
 
 
@@ -211,11 +209,11 @@ def test_active_selection_keeps_a_fading_view_until_the_release_threshold():
     vi = torch.tensor([[[0.9], [0.15], [0.05]]])  # (B, C, P) = (1, 3, 1)
     oi = torch.tensor([[[10.0], [10.0], [10.0]]])
     s = SelectionSettings(method="active", min_visibility=0.2, release_visibility=0.1)
-    kw = {"visibility": vi, "observability": oi}
-    assert select_cameras(None, s, **kw)[0, :, 0].tolist() == [True, False, False]
+    kw = {"observability": oi}
+    assert select_cameras(vi, s, **kw)[0, :, 0].tolist() == [True, False, False]
     before = torch.tensor([[[True], [True], [True]]])
-    assert select_cameras(None, s, previous=before, **kw)[0, :, 0].tolist() == [True, True, False]
-    assert select_cameras(None, s, previous=~before, **kw)[0, :, 0].tolist() == [True, False, False]
+    assert select_cameras(vi, s, previous=before, **kw)[0, :, 0].tolist() == [True, True, False]
+    assert select_cameras(vi, s, previous=~before, **kw)[0, :, 0].tolist() == [True, False, False]
     # the visible method has no memory
     visible = SelectionSettings(method="visible", min_visibility=0.2, release_visibility=0.1)
-    assert select_cameras(None, visible, previous=before, **kw)[0, :, 0].tolist() == [True, False, False]
+    assert select_cameras(vi, visible, previous=before, **kw)[0, :, 0].tolist() == [True, False, False]

@@ -9,6 +9,10 @@ camera in its cell; a visible contour node whose outward side is covered by anot
 part lies on an *internal* edge, not on the silhouette outline, and is not matched to
 outline points either. Optionally, the rim nodes that the buffer hides behind their own part
 are decided exactly, by the ray from the camera against the part's triangles.
+
+This per-node occlusion decides which nodes take forces. The per-part visibility index that
+SelectCameras uses is not computed here: it is the part-box raster's
+(:mod:`torchtrack.raster.part_box`).
 """
 
 from __future__ import annotations
@@ -88,8 +92,6 @@ class Appearance:
         visible: (B, C, N) in front of the camera, inside the image, not hidden by another part.
         contour: (B, C, N) visible nodes on their part's occluding contour that lie on the
             silhouette outline of the whole model.
-        part_visibility: (B, C, P) fraction of each part's camera-facing nodes that are not hidden
-            (a coarse visibility index).
         roi: (B, C, 4) integer boxes (x0, y0, x1, y1), inclusive-exclusive, around the projected model.
         inner_contour: (B, C, N) visible nodes on their part's occluding contour in front of another
             part (an internal occluding contour, inside the silhouette), or None where not computed.
@@ -103,7 +105,6 @@ class Appearance:
     n_cam: torch.Tensor
     visible: torch.Tensor
     contour: torch.Tensor
-    part_visibility: torch.Tensor
     roi: torch.Tensor
     inner_contour: torch.Tensor | None = None
 
@@ -256,8 +257,7 @@ def synthesize_appearance(
     n_cam = torch.einsum("cij,bnj->bcni", cameras.R.to(n), n)
     if reuse is not None:
         return Appearance(
-            x, n, J, uv, depth, n_cam, reuse.visible, reuse.contour, reuse.part_visibility, reuse.roi,
-            reuse.inner_contour,
+            x, n, J, uv, depth, n_cam, reuse.visible, reuse.contour, reuse.roi, reuse.inner_contour,
         )
     # (a * a).sum().sqrt() rather than .norm(): far faster on these strided einsum outputs on the CPU
     ray = Xc / (Xc * Xc).sum(-1, keepdim=True).sqrt().clamp_min(torch.finfo(x.dtype).eps)
@@ -345,13 +345,6 @@ def synthesize_appearance(
         & other_outside & (probe_other > depth + inner_gap)
     )
 
-    # --- coarse visibility index per part -----------------------------------------------------
-    facing = inside & (cos < 0)
-    onehot = F.one_hot(node_part, P).to(x.dtype)  # (N, P)
-    n_facing = torch.einsum("bcn,np->bcp", facing.to(x.dtype), onehot)
-    n_vis = torch.einsum("bcn,np->bcp", (facing & ~hidden).to(x.dtype), onehot)
-    part_visibility = torch.where(n_facing > 0, n_vis / n_facing.clamp_min(1), torch.zeros_like(n_vis))
-
     # --- regions of interest around the projected model --------------------------------------
     big = torch.finfo(x.dtype).max
     inside2 = inside.unsqueeze(-1)
@@ -362,4 +355,4 @@ def synthesize_appearance(
     x0y0 = torch.where(any_in, (lo - roi_margin_px).floor().clamp(min=0), torch.zeros_like(lo))
     x1y1 = torch.where(any_in, torch.minimum((hi + roi_margin_px + 1).ceil(), size), torch.zeros_like(hi))
     roi = torch.cat([x0y0, x1y1], -1).long()
-    return Appearance(x, n, J, uv, depth, n_cam, visible, contour, part_visibility, roi, inner_contour)
+    return Appearance(x, n, J, uv, depth, n_cam, visible, contour, roi, inner_contour)

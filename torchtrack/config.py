@@ -174,15 +174,14 @@ class SelectionSettings:
     """SelectCameras.
 
     Attributes:
-        method: ``"active"`` (default) the paper's ordering: rasterised visibility index (with
-            hysteresis), then observability of the predicted motion; ``"visible"`` the cameras in which
-            a part is visible by the appearance's coarse node-count visibility (cheaper, no memory: on
-            mocap sessions 2 and 5 a forearm lost a camera for a frame and the right arm was lost for
-            good, as with ``"all"``); ``"all"`` every camera.
+        method: ``"active"`` (default) the paper's ordering: the cameras in which a part is visible
+            (with hysteresis), ordered by the observability of its predicted motion; ``"visible"`` the
+            cameras in which a part is visible, the most visible first (no memory, no observability);
+            ``"all"`` every camera. Every method takes the visibility index from the part-box raster.
         min_visibility: a part is visible from a camera when its visibility index is at least this.
         max_cameras: at most this many cameras per part (m in the paper).
-        raster_grid: ``"active"``: samples per side of each part's projected bounding box in the
-            visibility raster.
+        raster_grid: samples per side of each part's projected bounding box in the part-box raster of
+            the visibility index.
         min_observability: ``"active"`` also drops a visible camera whose observability index is below
             this fraction of the part's best camera's (a degenerate view). Off (0) by default: on the
             degenerate rig, dropping the camera that looks along the forearm lost the arm (0.2: 35.4 mm

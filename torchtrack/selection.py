@@ -1,16 +1,20 @@
 """SelectCameras: which cameras each body part takes its forces from.
 
+Visibility here, under every method, is the part-box raster's index
+(:func:`~torchtrack.raster.part_box.model_part_box_visibility`: visible over unoccluded projected
+area, a hard raster over each part's projected box), the tracker's only visibility index; the
+differentiable soft rasteriser (:mod:`torchtrack.raster.soft`) does not run here.
+
 The selection is a pluggable step. The built-in policies:
 
 * ``"all"``: every camera for every part;
-* ``"visible"``: the cameras from which a part is visible (the appearance's node-count visibility
-  index at least ``min_visibility``), at most ``max_cameras`` of them, the most visible first;
+* ``"visible"``: the cameras from which a part is visible (its visibility index at least
+  ``min_visibility``), at most ``max_cameras`` of them, the most visible first;
 * ``"active"``: the paper's ordering phase. A part is visible from a camera when its visibility
-  index (visible over unoccluded projected area, from the hard part-box raster
-  :func:`~torchtrack.raster.part_box.part_box_visibility`) is at least ``min_visibility``; the visible cameras
-  are ordered by the observability index of the part's predicted motion (the area swept between its
-  current and predicted occluding contours, :mod:`torchtrack.observability`) and the best
-  ``max_cameras`` are used. With ``min_observability`` > 0, a visible camera whose view of the
+  index is at least ``min_visibility`` (with hysteresis); the visible cameras are ordered by the
+  observability index of the part's predicted motion (the area swept between its current and
+  predicted occluding contours, :mod:`torchtrack.observability`) and the best ``max_cameras`` are
+  used. With ``min_observability`` > 0, a visible camera whose view of the
   predicted motion is degenerate (its index below that fraction of the part's best camera's) is
   dropped too, but never one of the ``keep_observant`` (3) most observant. It is off by default: a
   camera looking along a forearm sees little of its predicted motion, yet its outline still pins the
@@ -85,10 +89,9 @@ def motion_observability(
 
 
 def select_cameras(
-    appearance,
+    visibility: torch.Tensor,
     settings,
     *,
-    visibility: torch.Tensor | None = None,
     observability: torch.Tensor | None = None,
     min_observability: float = 0.0,
     keep_observant: int = 3,
@@ -97,10 +100,8 @@ def select_cameras(
     """The cameras selected by every part.
 
     Args:
-        appearance: the :class:`~torchtrack.appearance.Appearance` of the predicted state (only its
-            ``part_visibility`` is read, when ``visibility`` is not given).
+        visibility: (B, C, P) visibility indices of the predicted state.
         settings: :class:`~torchtrack.config.SelectionSettings`.
-        visibility: (B, C, P) visibility indices (default: the appearance's coarse node-count index).
         observability: (B, C, P) observability indices; ``"active"`` orders the visible cameras by it
             (without it, by visibility) and keeps the best ``max_cameras``.
         min_observability: ``"active"`` also drops a visible camera whose observability is below this
@@ -121,10 +122,10 @@ def select_cameras(
         >>> vi = torch.tensor([[[0.9], [0.1], [0.8], [0.7]]])  # (B, C, P) = (1, 4, 1)
         >>> oi = torch.tensor([[[30.0], [90.0], [60.0], [2.0]]])
         >>> s = SelectionSettings(method="active", max_cameras=2)
-        >>> select_cameras(None, s, visibility=vi, observability=oi)[0, :, 0].tolist()
+        >>> select_cameras(vi, s, observability=oi)[0, :, 0].tolist()
         [True, False, True, False]
     """
-    vi = appearance.part_visibility if visibility is None else visibility  # (B, C, P)
+    vi = visibility  # (B, C, P)
     if settings.method == "all":
         return torch.ones_like(vi, dtype=torch.bool)
     visible = vi >= settings.min_visibility
@@ -149,12 +150,11 @@ def select_cameras(
 class CameraSelector:
     """SelectCameras for one model and rig, with what it keeps between frames.
 
-    ``"active"`` computes the visibility index with the hard part-box raster
-    (:func:`~torchtrack.raster.part_box.part_box_visibility`: ``grid x grid`` samples over each part's projected
-    box, on meshes decimated to ``max_faces_per_part``, built once) and the observability index of
-    the motion from the last updated state's appearance to the predicted one, on part outlines
-    thinned to ``bins`` angular sectors. ``"visible"`` and ``"all"`` use the appearance's node-count
-    visibility and cost nothing.
+    Every method takes the visibility index from the part-box raster
+    (:func:`~torchtrack.raster.part_box.model_part_box_visibility`: ``grid x grid`` samples over each
+    part's projected box, on meshes decimated to ``max_faces_per_part``, built once). ``"active"``
+    adds the observability index of the motion from the last updated state's appearance to the
+    predicted one, on part outlines thinned to ``bins`` angular sectors.
 
     Args:
         model: the :class:`~torchtrack.model.BodyModel`.
@@ -221,14 +221,14 @@ class CameraSelector:
             mask (B, C, P), visibility (B, C, P) and observability (B, C, P) or None.
         """
         sel = self.settings
-        if sel.method != "active":
-            return select_cameras(predicted, sel), predicted.part_visibility, None
         vi = self.visibility(q)
+        if sel.method != "active":
+            return select_cameras(vi, sel), vi, None
         oi = None
         if current is not None and current.uv.shape[0] == q.shape[0]:
             with torch.no_grad():
                 oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1], bins=self.bins)
-        mask = select_cameras(predicted, sel, visibility=vi, observability=oi, min_observability=self.min_observability,
+        mask = select_cameras(vi, sel, observability=oi, min_observability=self.min_observability,
                               keep_observant=self.keep_observant, previous=self._previous)  # fmt: skip
         self._previous = mask
         return mask, vi, oi

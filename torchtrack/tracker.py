@@ -125,7 +125,7 @@ class FrameReport:
             has left the observed silhouettes (the update is kept; the estimate is unreliable).
         notes: per batch element, per-camera remarks (missing frame, empty silhouette...).
         camera_mask: (B, C, P) the cameras each part selected.
-        part_visibility: (B, C, P) visibility indices.
+        part_visibility: (B, C, P) visibility indices (the part-box raster, :mod:`torchtrack.raster.part_box`).
         observability: (B, C, P) observability indices of the predicted motion (``"active"`` selection).
         matches: the outline matches of the final iteration (None when no update ran).
         inner_matches: the internal occluding contours of the final iteration (None without).
