@@ -16,7 +16,8 @@ For each, at B = 1, 8 and 64 (float32, random ``q`` within +-0.8 rad, a root pos
 poses (``model.link_poses(q, root)``, FK alone) and the tracker's call
 (``model.nodes_and_jacobian(q, root)``: FK, nodes and their analytic Jacobians). Each figure is
 the median of ``--blocks`` blocks of calls, blocks of the two implementations interleaved so
-that both see the same load. Printed: microseconds per call, the ratio pk / before, and the
+that both see the same load; on the CPU a block is timed by this thread's CPU time, so run it
+with one torch thread. Printed: microseconds per call, the ratio pk / before, and the
 largest difference of the link poses (metres, rotation entries) between the two, and of each
 from a float64 reference.
 
@@ -116,12 +117,15 @@ def _sync(device: torch.device) -> None:
 
 
 def _block_us(fn, calls: int, device: torch.device) -> float:
+    """Microseconds per call: this thread's CPU time on the CPU (other processes' load does not
+    count; run with one torch thread), wall time on CUDA."""
+    clock = time.perf_counter if device.type == "cuda" else time.thread_time
     _sync(device)
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(calls):
         fn()
     _sync(device)
-    return 1e6 * (time.perf_counter() - t0) / calls
+    return 1e6 * (clock() - t0) / calls
 
 
 def compare(name: str, urdf: Path, before_cls, args, device: torch.device) -> list[dict]:
