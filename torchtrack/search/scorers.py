@@ -250,13 +250,17 @@ class HullScorer:
         model, cameras, root, silhouettes: as for :class:`SilhouetteScorer`.
         voxel: the voxel size, metres.
         seed: seeds the volume samples.
+        coarse: build ``.coarse``, the same scorer at twice the voxel size (eight times fewer samples),
+            for the search's first rounds; else ``.coarse`` is this scorer.
     """
 
-    def __init__(self, model, cameras, root, silhouettes, *, voxel: float = 0.02, seed: int = 0) -> None:
+    def __init__(self, model, cameras, root, silhouettes, *, voxel: float = 0.02, seed: int = 0,
+                 coarse: bool = True) -> None:
         from scipy import ndimage
 
         self.model = model
-        self.coarse = self
+        self.coarse = (HullScorer(model, cameras, root, silhouettes, voxel=2 * voxel, seed=seed, coarse=False)
+                       if coarse else self)
         #: population factor: a hull candidate costs a fraction of a silhouette one
         self.budget = 4
         self.cameras = cameras.to(device=model.device, dtype=model.dtype)
