@@ -80,9 +80,40 @@ def test_shipped_configs_are_valid():
 
 
 def test_default_config_file_matches_the_code():
+    import importlib.util
+
     from torchtrack.config import TrackerConfig, load_config
 
-    assert load_config(Path(__file__).parents[1] / "configs" / "default.toml") == TrackerConfig()
+    path = Path(__file__).parents[1] / "configs" / "default.toml"
+    assert load_config(path) == TrackerConfig()
+    script = path.parents[1] / "scripts" / "write_default_config.py"
+    spec = importlib.util.spec_from_file_location("write_default_config", script)
+    writer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(writer)
+    assert path.read_text(encoding="utf-8") == writer.render(), "run scripts/write_default_config.py"
+
+
+def test_shipped_configs_load_by_name(tmp_path, monkeypatch):
+    from torchtrack.config import load_config, shipped_configs
+    from torchtrack.errors import ConfigError
+
+    shipped = shipped_configs()
+    assert {"default", "fast"} <= set(shipped)
+    assert load_config("fast") == load_config(shipped["fast"])
+    with pytest.raises(ConfigError, match=r"nor a shipped config \(default, fast"):
+        load_config("nope")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fast").write_text("[filter]\niterations = 7\n")  # a file of that name comes first
+    assert load_config("fast").filter.iterations == 7
+
+
+def test_version(capsys):
+    import torchtrack
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0
+    assert capsys.readouterr().out.strip() == f"torchtrack {torchtrack.__version__}"
 
 
 def test_retired_keys_load_and_threads_do_not_count_as_settings():

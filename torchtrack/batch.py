@@ -793,7 +793,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The command's arguments."""
     parser.add_argument("archive", help="folder of session folders (nested folders allowed)")
     parser.add_argument("--out", required=True, help="results root: ARCHIVE/a/b is written to OUT/a/b")
-    parser.add_argument("--config", help="TOML config (see configs/); defaults when omitted")
+    parser.add_argument(
+        "--config", help="TOML config, or a shipped config by name (default, fast); defaults when omitted"
+    )
     parser.add_argument("--batch-size", type=int, default=8, help="most compatible sessions tracked as one batch")
     parser.add_argument(
         "--workers", type=int,

@@ -128,6 +128,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+_CONFIG_HELP = "TOML config, or a shipped config by name (default, fast); defaults when omitted"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from torchtrack import __version__
 
@@ -155,7 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session", help="session folder")
     p.add_argument("more", nargs="*", help="more sessions, tracked in the same batch")
     p.add_argument("--out", required=True, help="result folder (with several sessions: a parent folder)")
-    p.add_argument("--config", help="TOML config (see configs/); defaults when omitted")
+    p.add_argument("--config", help=_CONFIG_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace earlier results")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
@@ -189,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", default="torchtrack-demo", help="folder for the session, results and figure")
     p.add_argument("--frames", type=int, default=120)
     p.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
-    p.add_argument("--config", help="TOML config (defaults when omitted)")
+    p.add_argument("--config", help=_CONFIG_HELP)
     p.set_defaults(func=_cmd_demo)
 
     import importlib

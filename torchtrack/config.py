@@ -1,10 +1,14 @@
-"""Tracker settings: small frozen dataclasses, loaded from TOML files in ``configs/``.
+"""Tracker settings: small frozen dataclasses, loaded from TOML files such as those in ``configs/``.
 
 A config file has one table per settings group (``[filter]``, ``[evidence]``,
 ``[matching]``, ``[selection]``, ``[model]``, ``[output]``, ``[search]``, ``[hypotheses]``). Every key is optional; an
 unknown table or key, a value of the wrong type or outside its range is a
 :class:`~torchtrack.errors.ConfigError` naming the file and the key, raised before any
 work starts. The config actually used is written back into every run folder.
+
+The package ships ``default.toml`` (every key at its default, with its description) and
+``fast.toml``; :func:`load_config` takes them by name (``"fast"``), and :func:`shipped_configs`
+says where they are, to copy and edit.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from torchtrack._files import read_toml
+from torchtrack._resources import shipped_folder
 from torchtrack.errors import ConfigError
 
 __all__ = [
@@ -29,6 +34,7 @@ __all__ = [
     "HypothesesSettings",
     "TrackerConfig",
     "load_config",
+    "shipped_configs",
     "config_to_dict",
     "result_settings",
 ]
@@ -394,12 +400,39 @@ def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> 
     return cfg
 
 
+def shipped_configs() -> dict[str, Path]:
+    """The configs torchtrack ships with, by name: ``{"default": .../default.toml, "fast": ...}``.
+
+    They are the repository's ``configs/*.toml`` (``torchtrack/_configs`` in an installed wheel); the
+    example sweeps are in the ``sweeps/`` folder beside them. Empty when the package carries none.
+    """
+    folder = shipped_folder("configs")
+    if folder is None:
+        return {}
+    return {p.stem: p for p in sorted(folder.glob("*.toml"))}
+
+
 def load_config(path: str | Path | None) -> TrackerConfig:
-    """Load and validate a TOML config; ``None`` gives the defaults."""
+    """Load and validate a TOML config; ``None`` gives the defaults.
+
+    Args:
+        path: a TOML file, or the name of a shipped config (``"default"``, ``"fast"``: see
+            :func:`shipped_configs`) when no file or folder of that name exists.
+
+    Raises:
+        ConfigError: the file is missing or unreadable, or a table, key or value is invalid.
+    """
     if path is None:
         return TrackerConfig()
     path = Path(path)
-    data = read_toml(path, ConfigError, missing="config file not found")
+    missing = "config file not found"
+    if not path.exists() and path.suffix == "" and len(path.parts) == 1:
+        shipped = shipped_configs()
+        if path.name in shipped:
+            path = shipped[path.name]
+        else:
+            missing += f", nor a shipped config ({', '.join(shipped) or 'none installed'})"
+    data = read_toml(path, ConfigError, missing=missing)
     return config_from_dict(data, source=path)
 
 
