@@ -35,6 +35,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import json  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -170,7 +171,10 @@ def _table(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--work", default="/tmp/torchtrack-ablation", help="session and result folder (reused)")
+    p.add_argument(
+        "--work", default=str(Path(tempfile.gettempdir()) / "torchtrack-ablation"),
+        help="session and result folder (reused)",
+    )
     p.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), choices=[c.name for c in CASES])
     p.add_argument("--methods", nargs="+", default=["all", "visible", "active"])
     p.add_argument("--frames", type=int, default=None, help="frames of every case (default: per case)")

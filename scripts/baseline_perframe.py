@@ -32,7 +32,7 @@ limits enforced by evaluating the data terms at ``clamp(q)`` plus a stiff quadra
     python scripts/baseline_perframe.py SESSION --out OUT [--frames START END] [--max-iter N]
         [--threads 1] [--overwrite]
 
-The result folder has the files of SESSION_FORMAT.md, scored by ``torchtrack eval`` exactly like
+The result folder has the files of docs/session-format.md, scored by ``torchtrack eval`` exactly like
 the tracker's.
 """
 

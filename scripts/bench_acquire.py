@@ -11,7 +11,7 @@ reports:
 * the acquisition's wall-clock and CPU time.
 
 Example:
-    python scripts/bench_acquire.py --work /tmp/bench-acquire --frames 30 --track groove twoarm
+    python scripts/bench_acquire.py --work bench-acquire --frames 30 --track groove twoarm
 """
 
 from __future__ import annotations

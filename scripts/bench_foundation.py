@@ -24,7 +24,7 @@ Three groups of figures:
 
 Usage:
     python scripts/bench_foundation.py                       # one thread
-    python scripts/bench_foundation.py --threads 2 --json /tmp/foundation.json
+    python scripts/bench_foundation.py --threads 2 --json foundation.json
     python scripts/bench_foundation.py --quick               # fewer repeats and frames
 """
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fnmatch
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -46,6 +47,41 @@ def test_every_shipped_file_is_package_data():
     assert files
     left_out = [str(p.relative_to(REPO)) for p in files if not any(fnmatch.fnmatch(p.name, g) for g in globs)]
     assert not left_out, f"pyproject.toml's package-data globs miss {left_out}"
+
+
+#: An absolute path on a developer's machine: a home, a scratch or temporary folder, a Windows drive.
+MACHINE_PATH = re.compile(
+    r"(?<![\w.~$-])/(?:home|Users|root|work|tmp|mnt|scratch|media|private/var|var/folders)/"
+    r"|\b[A-Za-z]:\\(?:Users|Documents)"
+)
+#: Where a path would mislead: the package, its data and configs, the documentation and the scripts.
+SCANNED = ["torchtrack", "configs", "assets", "docs", "scripts", "README.md", "CHANGELOG.md", "pyproject.toml"]
+TEXT_SUFFIXES = {".py", ".md", ".toml", ".txt", ".urdf", ".sh", ".cfg", ".json", ".rst"}
+
+
+def test_no_machine_paths_in_the_package_and_docs():
+    files = []
+    for name in SCANNED:
+        p = REPO / name
+        files += [p] if p.is_file() else [f for f in p.rglob("*") if f.suffix in TEXT_SUFFIXES]
+    assert len(files) > 50
+    hits = []
+    for f in files:
+        for n, line in enumerate(f.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            if MACHINE_PATH.search(line):
+                hits.append(f"{f.relative_to(REPO)}:{n}: {line.strip()}")
+    assert not hits, "absolute machine paths:\n" + "\n".join(hits)
+
+
+def test_the_session_format_is_in_the_repository():
+    doc = REPO / "docs" / "session-format.md"
+    assert doc.is_file()
+    stale = []
+    for f in [*(REPO / "torchtrack").rglob("*.py"), *(REPO / "scripts").glob("*.py"), REPO / "README.md"]:
+        text = f.read_text(encoding="utf-8")
+        if "SESSION_FORMAT" in text or "../shared/" in text:
+            stale.append(str(f.relative_to(REPO)))
+    assert not stale, f"cite docs/session-format.md instead: {stale}"
 
 
 # --------------------------------------------------------------------------------------

@@ -47,7 +47,7 @@ def make_inputs(T: int = 7, seed: int = 0) -> dict:
             "device": "cpu",
             "frame_ms": np.array([1.5, 2.5]),
             "missing": [5],
-            "out": Path("/tmp/x"),
+            "out": Path("results/x"),
             "n": np.int64(3),
         },
     )
@@ -79,7 +79,7 @@ def test_round_trip(tmp_path):
         "device": "cpu",
         "frame_ms": [1.5, 2.5],
         "missing": [5],
-        "out": "/tmp/x",
+        "out": "results/x",
         "n": 3,
     }
     assert (out / "run.json").read_text().startswith("{\n  ")  # pretty

@@ -33,7 +33,7 @@ class TorchtrackError(Exception):
 
 
 class SessionError(TorchtrackError):
-    """A session folder violates SESSION_FORMAT.md."""
+    """A session folder violates docs/session-format.md."""
 
 
 class ModelError(TorchtrackError):

@@ -2,7 +2,7 @@
 
 Sessions that share a subject model, a rig and a frame rate are tracked together, as
 one batch of the filter. Each gets a result folder holding the files of
-SESSION_FORMAT.md, the config used (``config.toml``) and TensorBoard logs (``tb/``).
+docs/session-format.md, the config used (``config.toml``) and TensorBoard logs (``tb/``).
 
 A batch element may also carry settings of its own (``config`` as one config per
 element), and a session may appear more than once: its frames are then decoded once and

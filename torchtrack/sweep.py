@@ -33,7 +33,7 @@ evidence's ``unsupported_weight``) are tracked together as one batch, in which e
 frames are decoded once and its image evidence shared; the others become separate runs.
 
 The output folder holds one result folder per setting and session
-(``<out>/<setting>/<session>/``, the files of SESSION_FORMAT.md), the ranked table
+(``<out>/<setting>/<session>/``, the files of docs/session-format.md), the ranked table
 ``sweep.csv`` (also printed), ``sweep.json`` with the per-session figures, and TensorBoard
 hparams under ``<out>/tb``. The base config's ``[output]`` table is overridden: the results'
 own per-frame TensorBoard logs are written only with ``--run-logs``, progress bars follow

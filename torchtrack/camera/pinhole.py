@@ -1,6 +1,6 @@
 """Calibrated pinhole cameras with OpenCV (Brown-Conrady) lens distortion, batched over a rig.
 
-Conventions (SESSION_FORMAT.md): the camera frame is OpenCV's (x right, y down, z forward),
+Conventions (docs/session-format.md): the camera frame is OpenCV's (x right, y down, z forward),
 ``x_cam = R x_world + t``, pixel ``(0, 0)`` is the *centre* of the top-left pixel, so an image of
 ``(w, h)`` pixels covers ``[-0.5, w - 0.5) x [-0.5, h - 0.5)``.
 

@@ -1,4 +1,4 @@
-"""Session archives and results (SESSION_FORMAT.md): reading, validation and atomic writing."""
+"""Session archives and results (docs/session-format.md): reading, validation and atomic writing."""
 
 from torchtrack.io.frames import FrameError, VideoReader, read_mask_png, read_png, write_png, write_video
 from torchtrack.io.results import (

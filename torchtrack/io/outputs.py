@@ -20,7 +20,7 @@ from torchtrack.errors import TorchtrackError
 
 __all__ = ["RESULT_FILES", "check_output_folder", "make_folder", "ResultFolders"]
 
-#: Files a result folder receives (SESSION_FORMAT.md), ``run.json`` last.
+#: Files a result folder receives (docs/session-format.md), ``run.json`` last.
 RESULT_FILES = ("config.toml", "joints.csv", "links.csv", "kinematics.csv", "run.json")
 
 _NAME_MAX = 255  # bytes of one path component on common file systems

@@ -1,6 +1,6 @@
 """Results (and ground truth): ``joints.csv``, ``links.csv``, ``kinematics.csv``, ``run.json``.
 
-The schemas are those of SESSION_FORMAT.md:
+The schemas are those of docs/session-format.md:
 
 * ``joints.csv``: ``frame, time_s, <one column per joint>`` (radians / metres);
 * ``links.csv``: long format ``frame, time_s, link, x, y, z, qw, qx, qy, qz`` (world frame,

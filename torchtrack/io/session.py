@@ -1,4 +1,4 @@
-"""Session archives (SESSION_FORMAT.md): validated, lazy reading, and atomic writing.
+"""Session archives (docs/session-format.md): validated, lazy reading, and atomic writing.
 
 :func:`open_session` checks a session folder completely but cheaply (TOML files, the
 calibration, the URDF and its meshes, the frame folders' listings, the *headers* of the

@@ -9,7 +9,7 @@ Everything is seeded: the same arguments give byte-identical frames.
 
 Example:
     >>> from torchtrack.synth import synthesize
-    >>> synthesize("groove", "/tmp/groove", frames=3, size=(160, 120))  # doctest: +SKIP
+    >>> synthesize("groove", "groove", frames=3, size=(160, 120))  # doctest: +SKIP
 """
 
 from __future__ import annotations
