@@ -49,33 +49,50 @@ class FilterSettings:
     """The extended Kalman filter (state u = (q_dot, q), system model u_dot = A u + w).
 
     Attributes:
-        damping: c in A = [[-c I, 0], [I, 0]]; the paper uses c = 1 (velocity decays as e^{-c t}).
+        damping: c in A = [[-c I, 0], [I, 0]], 1/s: between measurements the predicted velocity
+            decays as e^{-c t}. The paper uses c = 1. Raise it for motion that stops and starts,
+            lower it towards 0 for motion that keeps its speed.
         acc_std: standard deviation of the white generalised acceleration noise, rad/s^2 (m/s^2 for
-            prismatic joints); sets Q.
-        meas_std_px: standard deviation of one contour-point measurement along the contour normal, pixels.
-        iterations: Gauss-Newton iterations of the iterated EKF update (1 = plain EKF); the first sees the
-            outlines only, the later ones the internal contours too.
-        init_q_std: initial standard deviation of q around the session's [initial] values, rad.
-        init_qdot_std: initial standard deviation of q_dot, rad/s.
-        gate_chi2: Mahalanobis gate for one measurement (chi-square, 1 degree of freedom).
-        lost_nis: a frame is *lost* when the mean normalised innovation squared of its matches exceeds this.
-        lost_support: ... or when less than this fraction of a part's visible surface nodes projects inside
-            the observed silhouettes.
-        huber: Huber threshold of the iterated update, in standard deviations of a measurement: rows with
-            larger residuals are down-weighted (iteratively reweighted least squares), which bounds the
-            pull of wrong matches and local shape errors. 0 gives plain least squares.
-        common_offset_std_px: standard deviation of an offset along the normals shared by all the contour
-            points of one part in one camera (its outline dilated or eroded by the part's radius error,
-            the silhouette threshold or blur), pixels. The update marginalises it, so the pose is not
-            bent to explain a thicker or thinner outline. 0 treats every point as independent.
-        search_damping: damping of the update's first linearisation (the outlines only: it chooses where
-            the model is projected again and the internal contours are searched) along the combinations
-            of joints that the outlines observe only by cancellation, such as a forearm's pitch while it
-            crosses the torso: there an outline's shape error moves the estimate far and the search then
-            locks on to the wrong edges. The later linearisations are plain, so a fast motion still gets
-            there. With ``iterations = 3``, 0.3 brought twoarm's left fingertip max from 12 to 5 mm and
-            left mocap as it was; with 2 iterations the same damping delayed the serve (fingertip means
-            10-20 % higher). 0: off.
+            prismatic joints); sets Q. Raise it when the estimate lags behind fast motion, lower it
+            when it jitters on slow motion or noisy images.
+        meas_std_px: standard deviation of one contour-point measurement along the contour normal,
+            pixels. Raise it for blurred, compressed or low-resolution images.
+        iterations: linearisations of the iterated EKF update (1 = plain EKF); the first sees the
+            outlines only, the later ones the internal contours too. Each one projects and matches
+            the model again: fewer is faster. ``search_damping`` damps the first one; use at least
+            3 with it.
+        init_q_std: initial standard deviation of q around the given start pose (the session's
+            [initial]), rad. Raise it when [initial] is only roughly known.
+        init_qdot_std: initial standard deviation of q_dot around 0, rad/s. Raise it when the
+            subject already moves at the first frame.
+        gate_chi2: Mahalanobis gate of one measurement: a row whose normalised innovation squared
+            under the prediction exceeds this is not used (chi-square, 1 degree of freedom: 16
+            rejects about 6e-5 of the correct rows). Lower it to reject wrong matches sooner.
+        lost_nis: a frame is *lost* when the mean normalised innovation squared of its matches
+            exceeds this (about 1 when the model fits the images). Lower it to report divergence
+            sooner, raise it if frames that fit are reported lost.
+        lost_support: ... or when less than this fraction of a part's visible surface nodes projects
+            inside the observed silhouettes; a lost part is searched again (``[search] reacquire``).
+            Lower it for silhouettes that miss parts of the subject (low contrast, shadows).
+        huber: Huber threshold of the iterated update, in standard deviations of a measurement: rows
+            with larger residuals are down-weighted (iteratively reweighted least squares), which
+            bounds the pull of wrong matches and local shape errors. Lower it when wrong matches pull
+            the model off; 0 gives plain least squares.
+        common_offset_std_px: standard deviation of an offset along the normals shared by all the
+            contour points of one part in one camera (its outline dilated or eroded by the part's
+            radius error, the silhouette threshold or blur), pixels. The update marginalises it, so
+            the pose is not bent to explain a thicker or thinner outline. Raise it for a model whose
+            girths are uncertain (a template rather than an acquired model); 0 treats every point as
+            independent.
+        search_damping: damping factor of the update's first linearisation (the outlines only: it
+            chooses where the model is projected again and the internal contours are searched) along
+            the combinations of joints that the outlines observe only by cancellation, such as a
+            forearm's pitch while it crosses the torso: there an outline's shape error would move the
+            estimate far and the search would then lock on to the wrong edges. Two joints correlated
+            by rho get about ``search_damping * rho`` times their information along their
+            difference (:func:`~torchtrack.filter.cancellation_damping`). The later linearisations
+            are plain, so a fast motion still gets there; with fewer than 3 iterations it delays fast
+            motion. 0: off.
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
@@ -97,21 +114,33 @@ class EvidenceSettings:
     """Background subtraction, occluding contours and the smooth 2D contour model.
 
     Attributes:
-        k_sigma: silhouette threshold in units of the background noise
-            (threshold = k_sigma * sqrt(2) * sigma + margin).
-        margin: constant added to the threshold, grey levels in [0, 1].
-        roi_margin_px: margin around the projected model's bounding box, pixels.
-        min_area_px: silhouette components smaller than this many pixels are dropped.
-        use_canny: weigh contour points by the support of Canny edges on the outline.
-        canny_low: Canny hysteresis low threshold.
-        canny_high: Canny hysteresis high threshold.
-        unsupported_weight: weight of contour points without a Canny edge nearby.
+        k_sigma: silhouette threshold in units of the background noise sigma, estimated per camera
+            from its background image (threshold = k_sigma * sqrt(2) * sigma + margin). Raise it
+            for flicker or compression noise, lower it for a subject of little contrast.
+        margin: constant added to the threshold, grey levels in [0, 1] (0.02 is 5 of 255). Raise it
+            for slow changes of the lighting that the noise level does not cover.
+        roi_margin_px: margin around the projected model's bounding box, pixels; the evidence is
+            extracted inside that region only. Raise it when the subject moves farther than this
+            between two frames.
+        min_area_px: silhouette components smaller than this many pixels are dropped (specks of
+            noise). Lower it at low resolution, where a hand covers few pixels.
+        use_canny: weigh contour points by the support of Canny edges on the outline: a point with
+            no image edge nearby (a shadow, a blurred outline) counts less.
+        canny_low: Canny hysteresis low threshold, on the gradient magnitude of the [0, 1] grey
+            levels.
+        canny_high: Canny hysteresis high threshold. Lower both for images of little contrast.
+        unsupported_weight: weight of contour points without a Canny edge nearby, in [0, 1]
+            (1: the edges do not matter).
         refine_radius_px: half-length of the sub-pixel search profile along the normal, pixels.
-        smoothness_px: smoothing length of the closed contour curve, pixels.
-        ctrl_spacing_px: control-point spacing of the contour curve, pixels.
-        contour_spacing_px: arc-length spacing of the contour samples z, pixels.
-        workers: threads extracting the cameras' evidence in parallel (1: in the tracking thread). The
-            results do not depend on it.
+            Raise it for blurred images.
+        smoothness_px: smoothing length of the closed contour curve, pixels. Raise it for jagged
+            silhouettes; lower it to keep small features.
+        ctrl_spacing_px: control-point spacing of the contour curve, pixels; smaller follows finer
+            detail, at more cost.
+        contour_spacing_px: arc-length spacing of the contour samples z, pixels: each sample is one
+            measurement row. Smaller gives more rows and a slower update.
+        workers: threads extracting the cameras' evidence in parallel (1: in the tracking thread).
+            The results do not depend on it; match it to the free cores.
     """
 
     k_sigma: float = field(default=4.0, metadata=_range(0.0, 100.0, lo_open=True))
@@ -145,23 +174,31 @@ class MatchingSettings:
     """MatchAndMeasure: contour points to model nodes by the occluding-contour theorem.
 
     Attributes:
-        eps_scale: multiplies each part's normal-variation epsilon_i in the test n . k_z >= epsilon_i.
-        max_distance_px: a contour point farther than this from every candidate node applies no force.
-        occlusion_tol_m: depth tolerance of the node visibility test, metres.
+        eps_scale: multiplies each part's normal-variation epsilon_i in the test n . k_z >= epsilon_i
+            that makes a node a candidate for a contour point (dimensionless). Lower it to admit
+            more candidates, raise it to admit only nodes whose normal is closer to the contour's.
+        max_distance_px: a contour point farther than this from every candidate node applies no
+            force, pixels. Raise it when the prediction can be farther off (fast motion), lower it to
+            ignore clutter near the subject.
+        occlusion_tol_m: depth tolerance of the node visibility test, metres: a node is hidden when
+            another part is nearer than its depth minus this. Raise it for coarse meshes.
         rim_correction: subtract the sagitta of a matched node's offset from the exact rim (from the
-            local surface radius and n . k_z) from its residual.
-        inner_contours: also measure internal occluding contours (a part's rim in front of another part,
-            inside the silhouette): the strongest intensity step along each predicted rim node's image
-            normal (greyscale frames only; sessions of precomputed masks have none).
+            local surface radius and n . k_z) from its residual. It removes a bias of the discrete
+            surface; off only to compare.
+        inner_contours: also measure internal occluding contours (a part's rim in front of another
+            part, inside the silhouette): the strongest intensity step along each predicted rim
+            node's image normal (greyscale frames only; sessions of precomputed masks have none).
+            They observe a limb in front of the torso, which the outlines cannot.
         inner_search_px: how far along the normal an internal contour is searched, pixels.
-        inner_min_step: weakest intensity step accepted as an internal contour, grey levels in [0, 1]
-            per pixel.
-        inner_weight: weight of an internal-contour measurement relative to an outline one (its variance
-            is meas_std_px^2 / inner_weight).
-        exact_self_occlusion: decide the rim nodes that the coarse depth buffer hides behind their own
-            part by casting the camera's ray against the part's triangles (the buffer hides the rims of
-            a limb inclined towards the camera). Off by default: it costs about 10 % of a frame; on
-            mocap it lowered the left fingertip's mean error by a third.
+        inner_min_step: weakest intensity step accepted as an internal contour, grey levels in
+            [0, 1] per pixel. Raise it when clothing texture gives false steps; lower it when limb
+            and torso differ little in brightness.
+        inner_weight: weight of an internal-contour measurement relative to an outline one (its
+            variance is meas_std_px^2 / inner_weight).
+        exact_self_occlusion: decide the rim nodes that the coarse depth buffer hides behind their
+            own part by casting the camera's ray against the part's triangles (the buffer hides the
+            rims of a limb inclined towards the camera). It costs time every frame; turn it on when
+            limbs often point at a camera. The README gives its measured effect.
     """
 
     eps_scale: float = field(default=1.0, metadata=_range(0.0, 2.0))
@@ -181,19 +218,20 @@ class SelectionSettings:
 
     Attributes:
         method: ``"active"`` (default) the paper's ordering: rasterised visibility index (with
-            hysteresis), then observability of the predicted motion; ``"visible"`` the cameras in which
-            a part is visible by the appearance's coarse node-count visibility (cheaper, no memory: on
-            mocap sessions 2 and 5 a forearm lost a camera for a frame and the right arm was lost for
-            good, as with ``"all"``); ``"all"`` every camera.
-        min_visibility: a part is visible from a camera when its visibility index is at least this.
-        max_cameras: at most this many cameras per part (m in the paper).
+            hysteresis), then observability of the predicted motion; ``"visible"`` the cameras in
+            which a part is visible by the appearance's coarse node-count visibility (cheaper, but
+            with no memory between frames: a part sliding behind another can lose a camera for a
+            frame); ``"all"`` every camera.
+        min_visibility: a part is visible from a camera when its visibility index (its visible
+            projected area over its projected area without occlusion, in [0, 1]) is at least this.
+        max_cameras: at most this many cameras per part (m in the paper), the most observant first.
+            Lower it to save time on a rig of many cameras.
         raster_grid: ``"active"``: samples per side of each part's projected bounding box in the
-            visibility raster.
-        min_observability: ``"active"`` also drops a visible camera whose observability index is below
-            this fraction of the part's best camera's (a degenerate view). Off (0) by default: on the
-            degenerate rig, dropping the camera that looks along the forearm lost the arm (0.2: 35.4 mm
-            mean tip error over three sessions and 26 lost frames, against 8.7 mm and none without the
-            drop)...
+            visibility raster. More is finer and slower.
+        min_observability: ``"active"`` also drops a visible camera whose observability index is
+            below this fraction of the part's best camera's (a degenerate view). 0 (off) keeps every
+            visible camera: the filter weighs each view by what its Jacobian observes, so a view
+            degenerate for the predicted motion adds no wrong information along it...
         keep_observant: ... but never one of this many most observant visible cameras.
         release_visibility: ``"active"``: a camera a part selected at the previous frame stays visible
             to it while its visibility index is at least this (at most ``min_visibility``): hysteresis,
@@ -214,8 +252,10 @@ class ModelSettings:
     """The subject model.
 
     Attributes:
-        node_budget: surface nodes kept per part (farthest-point subsampling).
-        allow_outside_meshes: let mesh paths point outside the session folder.
+        node_budget: surface nodes kept per part (farthest-point subsampling). More nodes give finer
+            occluding contours and matches at more cost per frame; fewer suit low resolutions.
+        allow_outside_meshes: let mesh paths point outside the session folder (only for sessions
+            you trust).
     """
 
     node_budget: int = field(default=1200, metadata=_range(8, 10**6))
@@ -244,13 +284,15 @@ class SearchSettings:
         init: ``"auto"`` searches when ``[initial]`` is absent from the session, and otherwise
             starts from ``[initial]`` unless it does not fit the first frame; ``"search"`` always
             searches; ``"given"`` always starts from ``[initial]`` (absent joints at 0).
-        population: candidate poses scored at once in one round of the search.
+        population: candidate poses scored at once in one round of the search. More explores more
+            widely, at more memory and time per round.
         rounds: resampling rounds per stage; each narrows the spread by ``decay``.
         elite: best candidates kept and resampled from at each round.
-        decay: the spread's factor per round.
+        decay: the spread's factor per round, in (0, 1]; closer to 1 narrows more slowly.
         passes: passes over the limbs: the first searches each limb on its own over the parts
             found so far, the later ones each limb again among all the others, in a narrower range.
         max_cells: the scoring grid's longer side, cells (the images are scored at this resolution).
+            Raise it when parts are thin in the image (a distant subject).
         fit_support: ``init = "auto"`` keeps ``[initial]`` when at least this fraction of every
             part's surface samples falls inside the first frame's silhouettes; the re-acquisition
             of a part is accepted at the same fraction.
@@ -291,13 +333,16 @@ class HypothesesSettings:
     """Several hypotheses per session, tracked as rows of the filter's batch.
 
     Attributes:
-        count: hypotheses per session (1: a single estimate, no weighting).
+        count: hypotheses per session (1: a single estimate, no weighting). Each costs about one
+            more session's appearance, selection, matching and update per frame (the images and
+            their evidence are shared).
         temperature: the silhouette score difference that divides a hypothesis' weight by e at
             each frame (weights follow exp(-score / temperature), the score of
-            :class:`~torchtrack.search.SilhouetteScorer`).
+            :class:`~torchtrack.search.SilhouetteScorer`). Lower it to follow the best fit faster.
         prune_weight: a hypothesis whose normalised weight falls below this is dropped and its row
             given to a new one.
-        merge_rad: two hypotheses whose joints all differ by less than this merge (their weights add).
+        merge_rad: two hypotheses whose joints all differ by less than this merge (their weights add),
+            rad.
         spawn_std: standard deviation, rad, of the new hypotheses drawn around the best one's
             joints of a weakly observed or lost part, where no search alternative is at hand.
     """
