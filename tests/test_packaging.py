@@ -49,6 +49,16 @@ def test_every_shipped_file_is_package_data():
     assert not left_out, f"pyproject.toml's package-data globs miss {left_out}"
 
 
+def test_version_has_one_source():
+    import torchtrack
+
+    assert PYPROJECT["project"]["dynamic"] == ["version"] and "version" not in PYPROJECT["project"]
+    assert SETUPTOOLS["dynamic"]["version"] == {"attr": "torchtrack.__version__"}
+    changelog = (REPO / "CHANGELOG.md").read_text(encoding="utf-8")
+    first = re.search(r"^## \[?(\d+\.\d+\.\d+)", changelog, re.M)
+    assert first and first.group(1) == torchtrack.__version__, "CHANGELOG.md's latest entry is the version"
+
+
 #: An absolute path on a developer's machine: a home, a scratch or temporary folder, a Windows drive.
 MACHINE_PATH = re.compile(
     r"(?<![\w.~$-])/(?:home|Users|root|work|tmp|mnt|scratch|media|private/var|var/folders)/"

@@ -2,6 +2,7 @@
 
 from torchtrack.errors import TorchtrackError
 
-__version__ = "0.1.0"
+#: The release; pyproject.toml reads it from here, ``torchtrack --version`` prints it.
+__version__ = "0.2.0"
 
 __all__ = ["TorchtrackError", "__version__"]

@@ -32,8 +32,10 @@ def package_versions() -> dict[str, str]:
     """Versions of torchtrack and the libraries that shape its results."""
     import importlib.metadata as md
 
-    out = {"python": platform.python_version()}
-    for name in ("torchtrack", "torch", "kornia", "pytorch-kinematics", "numpy", "trimesh", "scipy"):
+    from torchtrack import __version__
+
+    out = {"python": platform.python_version(), "torchtrack": __version__}  # the code that ran, installed or not
+    for name in ("torch", "kornia", "pytorch-kinematics", "numpy", "trimesh", "scipy"):
         try:
             out[name] = md.version(name)
         except md.PackageNotFoundError:
