@@ -12,7 +12,8 @@ from torchtrack.io.results import (
     write_links_csv,
     write_results,
 )
-from torchtrack.io.session import Session, SessionWriter, describe_session, open_session
+from torchtrack.io.session import Session, describe_session, open_session
+from torchtrack.io.session_writer import SessionWriter
 
 __all__ = [
     "FrameError",
