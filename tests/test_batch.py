@@ -274,7 +274,7 @@ class _DyingBackend:
 
 
 def test_group_lost_with_its_worker_is_split_and_retried():
-    from torchtrack.batch import _run_groups
+    from torchtrack.batch.work import _run_groups
 
     backend, echoed = _DyingBackend(), []
     groups = [[("a", "", ""), ("bad", "", "")], [("c", "", "")]]
