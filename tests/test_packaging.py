@@ -59,6 +59,15 @@ def test_version_has_one_source():
     assert first and first.group(1) == torchtrack.__version__, "CHANGELOG.md's latest entry is the version"
 
 
+def test_no_module_over_800_lines():
+    long = {}
+    for f in (REPO / "torchtrack").rglob("*.py"):
+        n = len(f.read_text(encoding="utf-8").splitlines())
+        if n > 800:
+            long[str(f.relative_to(REPO))] = n
+    assert not long, f"split along their seams: {long}"
+
+
 #: An absolute path on a developer's machine: a home, a scratch or temporary folder, a Windows drive.
 MACHINE_PATH = re.compile(
     r"(?<![\w.~$-])/(?:home|Users|root|work|tmp|mnt|scratch|media|private/var|var/folders)/"
