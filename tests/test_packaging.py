@@ -118,7 +118,8 @@ def _fresh_venv(tmp_path: Path) -> Path:
     ).stdout.strip()
     import site
 
-    outer = [p for p in site.getsitepackages() if Path(p).is_dir()]
+    outer = [*site.getsitepackages(), *([site.getusersitepackages()] if site.ENABLE_USER_SITE else [])]
+    outer = [p for p in outer if Path(p).is_dir()]
     Path(purelib, "outer-site-packages.pth").write_text("\n".join(outer) + "\n", encoding="utf-8")
     return python
 
