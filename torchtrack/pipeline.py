@@ -2,7 +2,7 @@
 
 Sessions that share a subject model, a rig and a frame rate are tracked together, as
 one batch of the filter. Each gets a result folder holding the files of
-SESSION_FORMAT.md, the config used (``config.toml``) and TensorBoard logs (``tb/``).
+docs/session-format.md, the config used (``config.toml``) and TensorBoard logs (``tb/``).
 
 A batch element may also carry settings of its own (``config`` as one config per
 element), and a session may appear more than once: its frames are then decoded once and
@@ -32,8 +32,10 @@ def package_versions() -> dict[str, str]:
     """Versions of torchtrack and the libraries that shape its results."""
     import importlib.metadata as md
 
-    out = {"python": platform.python_version()}
-    for name in ("torchtrack", "torch", "kornia", "pytorch-kinematics", "numpy", "trimesh", "scipy"):
+    from torchtrack import __version__
+
+    out = {"python": platform.python_version(), "torchtrack": __version__}  # the code that ran, installed or not
+    for name in ("torch", "kornia", "pytorch-kinematics", "numpy", "trimesh", "scipy"):
         try:
             out[name] = md.version(name)
         except md.PackageNotFoundError:

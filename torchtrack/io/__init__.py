@@ -1,4 +1,4 @@
-"""Session archives and results (SESSION_FORMAT.md): reading, validation and atomic writing."""
+"""Session archives and results (docs/session-format.md): reading, validation and atomic writing."""
 
 from torchtrack.io.frames import FrameError, VideoReader, read_mask_png, read_png, write_png, write_video
 from torchtrack.io.results import (
@@ -12,7 +12,8 @@ from torchtrack.io.results import (
     write_links_csv,
     write_results,
 )
-from torchtrack.io.session import Session, SessionWriter, describe_session, open_session
+from torchtrack.io.session import Session, describe_session, open_session
+from torchtrack.io.session_writer import SessionWriter
 
 __all__ = [
     "FrameError",
