@@ -16,6 +16,7 @@ from torchtrack.raster import (
     model_soft_visibility,
     part_box_visibility,
     part_meshes_tensors,
+    soft_coverage,
     soft_visibility,
     triangle_signed_distance,
 )
@@ -320,3 +321,44 @@ def test_part_box_raster_bad_inputs_and_empty():
     empty = part_box_visibility(torch.ones(2, 1, 3, 3, dtype=F64), torch.zeros(0, 3), torch.zeros(0), K, size=(4, 4),
                             n_parts=2)  # fmt: skip
     assert empty.index.shape == (2, 1, 2) and (empty.index == 0).all()
+
+
+def test_soft_coverage_matches_ray_casting_for_small_sigma():
+    """The coarse soft silhouette, thresholded, is the ray-cast coverage of the cell centres but near the
+    outline; its sum is the hard area."""
+    v, f, fp = _arm_torso_world()
+    cams = _rig(size=(128, 112))
+    Xc = cams.world_to_camera(torch.tensor(v)[None])
+    s = 0.5
+    img = soft_coverage(Xc, torch.tensor(f), torch.tensor(fp), cams, sigma_px=0.05, raster_scale=s)
+    assert img.shape == (1, 2, 56, 64)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    for c in range(len(cams)):
+        ys, xs = torch.meshgrid(torch.arange(56, dtype=F64), torch.arange(64, dtype=F64), indexing="ij")
+        uv = torch.stack([(xs + 0.5) / s - 0.5, (ys + 0.5) / s - 0.5], -1).reshape(1, -1, 2)
+        rays = cams.subset([c]).rays(uv)[0].numpy()
+        origin = np.broadcast_to(cams.centres[c].numpy(), rays.shape)
+        ref = torch.as_tensor(RayMeshIntersector(mesh).intersects_any(origin, rays)).reshape(56, 64)
+        got = img[0, c] > 0.5
+        assert 100 < int(ref.sum()) < 56 * 64 / 2
+        assert int((got != ref).sum()) <= 0.01 * int(ref.sum()), c
+        # the soft values are hard but within a sigmoid's width of the outline
+        assert float((img[0, c] - ref.double()).abs().sum()) < 0.03 * int(ref.sum())
+
+
+def test_soft_coverage_gradcheck():
+    """Float64 gradcheck of the soft silhouette in the vertices, on a tiny image, two overlapping parts."""
+    a = trimesh.creation.icosphere(0, radius=0.3)
+    b = trimesh.creation.icosphere(0, radius=0.25)
+    a.apply_translation([0.05, 0.0, 2.0])
+    b.apply_translation([-0.2, 0.1, 2.4])
+    v, f, fp = _scene([a, b])
+    K = torch.tensor([[[30.0, 0, 6.3], [0, 30, 5.8], [0, 0, 1]]], dtype=F64)
+
+    def fn(x):
+        return soft_coverage(x, torch.tensor(f), torch.tensor(fp), K, size=(13, 12), sigma_px=1.0)
+
+    x = torch.tensor(v)[None, None].requires_grad_(True)
+    out = fn(x)
+    assert 0.05 < float(out.detach().mean()) < 0.9
+    assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-5)

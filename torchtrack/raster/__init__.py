@@ -21,7 +21,9 @@ from torchtrack.raster.meshes import PartMeshes, VisibilityResult, part_meshes_t
 from torchtrack.raster.part_box import model_part_box_visibility, part_box_visibility
 from torchtrack.raster.soft import (
     SoftRasterSettings,
+    model_soft_coverage,
     model_soft_visibility,
+    soft_coverage,
     soft_visibility,
     triangle_signed_distance,
 )
@@ -36,5 +38,7 @@ __all__ = [
     "SoftRasterSettings",
     "soft_visibility",
     "model_soft_visibility",
+    "soft_coverage",
+    "model_soft_coverage",
     "triangle_signed_distance",
 ]

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -60,7 +61,10 @@ from torchtrack.raster.meshes import (
     posed_vertices,
 )
 
-__all__ = ["SoftRasterSettings", "soft_visibility", "model_soft_visibility", "triangle_signed_distance"]
+__all__ = [
+    "SoftRasterSettings", "soft_visibility", "model_soft_visibility", "soft_coverage", "model_soft_coverage",
+    "triangle_signed_distance",
+]
 
 
 @dataclass(frozen=True)
@@ -209,48 +213,20 @@ def _seg_dist2_t(p, a, b, eps: float):
     return (d * d).sum(-1), t
 
 
-def soft_visibility(
-    verts_cam: torch.Tensor,
-    faces: torch.Tensor,
-    face_part: torch.Tensor | None,
-    cameras,
-    *,
-    size=None,
-    n_parts: int | None = None,
-    sigma_px: float = 0.5,
-    gamma: float = 0.0,
-    raster_scale: float = 1.0,
-    cutoff: float = 6.0,
-    cull_backfaces: bool = True,
-    chunk: int = 1 << 21,
-    brute_force: bool = False,
-) -> VisibilityResult:
-    """Soft-rasterise triangle meshes in every camera; per part unoccluded and visible areas.
+class _Coverage(NamedTuple):
+    c: torch.Tensor  # (U, P) coverage of each part at each sampled pixel
+    z: torch.Tensor | None  # (U, P) the part's nearest depth there
+    pixel: torch.Tensor  # (U,) flat index into (B * C, Hmax, Wmax)
+    shape: tuple  # (B, C, P)
+    grid: tuple  # (Hmax, Wmax) of the sample grid
+    grid_sizes: tuple  # (Ws, Hs), (C,) each camera's own grid
+    scale: float
 
-    Args:
-        verts_cam: (B, C, V, 3) vertices in each camera's (OpenCV) frame, or a list of P per-part
-            (B, C, V_p, 3) tensors.
-        faces: (F, 3) vertex indices (counter-clockwise seen from outside when culling back faces),
-            or a list of P per-part (F_p, 3) index tensors into the part's own vertices.
-        face_part: (F,) part index of each face, in ``[0, n_parts)``; ``None`` with per-part lists.
-        cameras: a :class:`~torchtrack.camera.Cameras` rig of C cameras (distortion included), or
-            intrinsics ``K: (C, 3, 3)`` with ``size``.
-        size: ``(width, height)`` or (C, 2), only with ``K``.
-        n_parts: P (default ``face_part.max() + 1``).
-        sigma_px, gamma, raster_scale, cutoff, cull_backfaces, chunk: see :class:`SoftRasterSettings`.
-        brute_force: evaluate every (pixel, face) pair, without bounding-box truncation (a
-            reference for tests; tiny images only).
 
-    Returns:
-        :class:`VisibilityResult` with (B, C, P) tensors.
-
-    Example:
-        >>> tri = torch.tensor([[[[-1.0, -1, 4], [1, -1, 4], [0, 1, 4]]]], dtype=torch.float64)
-        >>> K = torch.tensor([[[10.0, 0, 7.5], [0, 10, 7.5], [0, 0, 1]]], dtype=torch.float64)
-        >>> r = soft_visibility(tri, torch.tensor([[0, 2, 1]]), torch.tensor([0]), K, size=(16, 16))
-        >>> round(float(r.index), 6)
-        1.0
-    """
+def _part_coverage(verts_cam, faces, face_part, cameras, size, n_parts, sigma_px, gamma, raster_scale,
+                   cutoff, cull_backfaces, chunk, brute_force, depth: bool = True) -> _Coverage:
+    """Per sampled (pixel, part) the coverage ``c_i(p)`` and the part's nearest depth there (the
+    fragment enumeration shared by :func:`soft_visibility` and :func:`soft_coverage`)."""
     verts_cam, faces, face_part, P = _mesh_inputs(verts_cam, faces, face_part, n_parts)
     if sigma_px <= 0 or not (0 < raster_scale <= 1) or gamma < 0:
         raise ValueError("need sigma_px > 0, 0 < raster_scale <= 1 and gamma >= 0")
@@ -298,8 +274,9 @@ def soft_visibility(
         fid, p = fid[ins], p[ins]
     f_bc, f_face = fb[fid], ff[fid]
     tri_g = uv_f[f_bc[:, None], faces[f_face]]
-    with contextlib.nullcontext() if gamma > 0 else torch.no_grad():
-        f_z = _fragment_depth(p, tri_g, z_v[f_bc[:, None], faces[f_face]])
+    if depth:
+        with contextlib.nullcontext() if gamma > 0 else torch.no_grad():
+            f_z = _fragment_depth(p, tri_g, z_v[f_bc[:, None], faces[f_face]])
     f_pix = (f_bc * Hmax + p[:, 1].long()) * Wmax + p[:, 0].long()
     f_key_part = face_part[f_face]
 
@@ -315,11 +292,11 @@ def soft_visibility(
         sab = uv_f[eb[g, None], edges[ee[g]]]
         d2, t = _seg_dist2_t(q, sab[:, 0], sab[:, 1], eps)
         dists.append(d2.clamp_min(eps * eps).sqrt())
-        za, zb = z_v[eb[g, None], edges[ee[g]]].unbind(-1)
-        with contextlib.nullcontext() if gamma > 0 else torch.no_grad():
-            ezs.append(1.0 / ((1.0 - t) / za + t / zb).clamp_min(eps))
+        if depth:
+            za, zb = z_v[eb[g, None], edges[ee[g]]].unbind(-1)
+            with contextlib.nullcontext() if gamma > 0 else torch.no_grad():
+                ezs.append(1.0 / ((1.0 - t) / za + t / zb).clamp_min(eps))
     e_d = torch.cat(dists) if dists else uv.new_zeros(0)
-    e_z = torch.cat(ezs) if ezs else uv.new_zeros(0)
     e_bc = eb[gid]
     e_pix = (e_bc * Hmax + qy) * Wmax + qx
     e_part = edge_part[ee[gid]]
@@ -341,13 +318,66 @@ def soft_visibility(
     dmin = torch.where(present, dmin, torch.full_like(dmin, pad))
     c = torch.sigmoid(torch.where(inside, dmin, -dmin) / sig)
     c = torch.where(present, c, torch.zeros_like(c)).reshape(U, P)
-    zall = torch.cat([f_z, e_z])
-    zfill = (float(zall.detach().max()) + 1.0) if zall.numel() else 1.0
-    zp = (
-        uv.new_full((U * P,), zfill)
-        .scatter_reduce(0, torch.cat([f_key, e_key]), zall, reduce="amin", include_self=True)
-        .reshape(U, P)
-    )
+    zp = None
+    if depth:
+        e_z = torch.cat(ezs) if ezs else uv.new_zeros(0)
+        zall = torch.cat([f_z, e_z])
+        zfill = (float(zall.detach().max()) + 1.0) if zall.numel() else 1.0
+        zp = (
+            uv.new_full((U * P,), zfill)
+            .scatter_reduce(0, torch.cat([f_key, e_key]), zall, reduce="amin", include_self=True)
+            .reshape(U, P)
+        )
+    return _Coverage(c, zp, upix, (B, C, P), (Hmax, Wmax), (Ws, Hs), s)
+
+
+def soft_visibility(
+    verts_cam: torch.Tensor,
+    faces: torch.Tensor,
+    face_part: torch.Tensor | None,
+    cameras,
+    *,
+    size=None,
+    n_parts: int | None = None,
+    sigma_px: float = 0.5,
+    gamma: float = 0.0,
+    raster_scale: float = 1.0,
+    cutoff: float = 6.0,
+    cull_backfaces: bool = True,
+    chunk: int = 1 << 21,
+    brute_force: bool = False,
+) -> VisibilityResult:
+    """Soft-rasterise triangle meshes in every camera; per part unoccluded and visible areas.
+
+    Args:
+        verts_cam: (B, C, V, 3) vertices in each camera's (OpenCV) frame, or a list of P per-part
+            (B, C, V_p, 3) tensors.
+        faces: (F, 3) vertex indices (counter-clockwise seen from outside when culling back faces),
+            or a list of P per-part (F_p, 3) index tensors into the part's own vertices.
+        face_part: (F,) part index of each face, in ``[0, n_parts)``; ``None`` with per-part lists.
+        cameras: a :class:`~torchtrack.camera.Cameras` rig of C cameras (distortion included), or
+            intrinsics ``K: (C, 3, 3)`` with ``size``.
+        size: ``(width, height)`` or (C, 2), only with ``K``.
+        n_parts: P (default ``face_part.max() + 1``).
+        sigma_px, gamma, raster_scale, cutoff, cull_backfaces, chunk: see :class:`SoftRasterSettings`.
+        brute_force: evaluate every (pixel, face) pair, without bounding-box truncation (a
+            reference for tests; tiny images only).
+
+    Returns:
+        :class:`VisibilityResult` with (B, C, P) tensors.
+
+    Example:
+        >>> tri = torch.tensor([[[[-1.0, -1, 4], [1, -1, 4], [0, 1, 4]]]], dtype=torch.float64)
+        >>> K = torch.tensor([[[10.0, 0, 7.5], [0, 10, 7.5], [0, 0, 1]]], dtype=torch.float64)
+        >>> r = soft_visibility(tri, torch.tensor([[0, 2, 1]]), torch.tensor([0]), K, size=(16, 16))
+        >>> round(float(r.index), 6)
+        1.0
+    """
+    cov = _part_coverage(verts_cam, faces, face_part, cameras, size, n_parts, sigma_px, gamma, raster_scale,
+                         cutoff, cull_backfaces, chunk, brute_force)
+    c, zp, upix, (B, C, P), (Hmax, Wmax), s = cov.c, cov.z, cov.pixel, cov.shape, cov.grid, cov.scale
+    dt, dev = c.dtype, c.device
+    eps = float(torch.finfo(dt).eps)
     l1m = torch.log((1.0 - c).clamp_min(eps))  # log(1 - c_p)
     if gamma == 0:
         with torch.no_grad():
@@ -362,12 +392,100 @@ def soft_visibility(
         T = torch.exp(occ.sum(-1))
     bc_u = upix // (Hmax * Wmax)
     cell = 1.0 / (s * s)
-    area = c.new_zeros(BC, P).index_add(0, bc_u, c) * cell
-    visible = c.new_zeros(BC, P).index_add(0, bc_u, c * T) * cell
+    area = c.new_zeros(B * C, P).index_add(0, bc_u, c) * cell
+    visible = c.new_zeros(B * C, P).index_add(0, bc_u, c * T) * cell
     area, visible = area.reshape(B, C, P), visible.reshape(B, C, P)
     index = visible / area.clamp_min(float(torch.finfo(dt).tiny) ** 0.5)
     index = torch.where(area > 0, index, torch.zeros_like(index))
     return VisibilityResult(area=area, visible_area=visible, index=index)
+
+
+def soft_coverage(
+    verts_cam: torch.Tensor,
+    faces: torch.Tensor,
+    face_part: torch.Tensor | None,
+    cameras,
+    *,
+    size=None,
+    n_parts: int | None = None,
+    sigma_px: float = 0.5,
+    raster_scale: float = 1.0,
+    cutoff: float = 6.0,
+    cull_backfaces: bool = True,
+    chunk: int = 1 << 21,
+    brute_force: bool = False,
+) -> torch.Tensor:
+    """Soft-rasterise triangle meshes in every camera; the soft silhouette image of their union.
+
+    At every sample the union over parts ``1 - prod_i (1 - c_i(p))`` of the parts' coverages (the
+    sum over parts of the visible weights that :func:`soft_visibility` aggregates), differentiable
+    in the vertices. As ``sigma_px -> 0`` it tends to the hard coverage of the sample centres.
+
+    Args:
+        verts_cam, faces, face_part, cameras, size, n_parts, brute_force: as in :func:`soft_visibility`.
+        sigma_px, raster_scale, cutoff, cull_backfaces, chunk: see :class:`SoftRasterSettings`.
+
+    Returns:
+        (B, C, Hs, Ws) coverage in [0, 1] on the sample grid of ``Hs = ceil(raster_scale * H)`` by
+        ``Ws = ceil(raster_scale * W)`` cells of the largest image (cell ``(i, j)`` centred at pixel
+        ``((j + 1/2) / s - 1/2, (i + 1/2) / s - 1/2)``, the centre of the pixels that an area
+        downsampling by ``1/s`` averages); 0 beyond a smaller camera's own grid.
+
+    Example:
+        >>> tri = torch.tensor([[[[-1.0, -1, 4], [1, -1, 4], [0, 1, 4]]]], dtype=torch.float64)
+        >>> K = torch.tensor([[[10.0, 0, 7.5], [0, 10, 7.5], [0, 0, 1]]], dtype=torch.float64)
+        >>> img = soft_coverage(tri, torch.tensor([[0, 2, 1]]), torch.tensor([0]), K, size=(16, 16))
+        >>> img.shape, round(float(img.sum()), 2)  # the hard area is 12.5 pixels; a corner gains
+        (torch.Size([1, 1, 16, 16]), 15.83)
+    """
+    cov = _part_coverage(verts_cam, faces, face_part, cameras, size, n_parts, sigma_px, 0.0, raster_scale,
+                         cutoff, cull_backfaces, chunk, brute_force, depth=False)
+    (B, C, _), (Hmax, Wmax) = cov.shape, cov.grid
+    union = 1.0 - torch.prod(1.0 - cov.c, dim=1)
+    img = cov.c.new_zeros(B * C * Hmax * Wmax).index_put((cov.pixel,), union)
+    return img.reshape(B, C, Hmax, Wmax)
+
+
+def _model_camera_vertices(model, cameras, q, root, meshes, max_faces_per_part):
+    if meshes is None:
+        meshes = part_meshes_tensors(model, max_faces_per_part)
+    return cameras.world_to_camera(posed_vertices(model, meshes, q, root)), meshes
+
+
+def model_soft_coverage(
+    model,
+    cameras: Cameras,
+    q: torch.Tensor,
+    root: torch.Tensor | None = None,
+    *,
+    meshes: PartMeshes | None = None,
+    max_faces_per_part: int | None = 1000,
+    settings: SoftRasterSettings | None = None,
+) -> torch.Tensor:
+    """The soft silhouette of a posed body model in every camera (:func:`soft_coverage`).
+
+    Args:
+        model, cameras, root, meshes, max_faces_per_part, settings: as in :func:`model_soft_visibility`
+            (``settings.gamma`` plays no part).
+        q: (B, D) joint values (the coverage is differentiable in them).
+
+    Returns:
+        (B, C, Hs, Ws) coverage on the grid of ``settings.raster_scale``.
+    """
+    settings = SoftRasterSettings() if settings is None else settings
+    Xc, meshes = _model_camera_vertices(model, cameras, q, root, meshes, max_faces_per_part)
+    return soft_coverage(
+        Xc,
+        meshes.faces,
+        meshes.face_part,
+        cameras,
+        n_parts=meshes.n_parts,
+        sigma_px=settings.sigma_px,
+        raster_scale=settings.raster_scale,
+        cutoff=settings.cutoff,
+        cull_backfaces=settings.cull_backfaces,
+        chunk=settings.chunk,
+    )
 
 
 def model_soft_visibility(
@@ -397,9 +515,7 @@ def model_soft_visibility(
         is the paper's VI.
     """
     settings = SoftRasterSettings() if settings is None else settings
-    if meshes is None:
-        meshes = part_meshes_tensors(model, max_faces_per_part)
-    Xc = cameras.world_to_camera(posed_vertices(model, meshes, q, root))
+    Xc, meshes = _model_camera_vertices(model, cameras, q, root, meshes, max_faces_per_part)
     return soft_visibility(
         Xc,
         meshes.faces,
