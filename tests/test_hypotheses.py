@@ -63,7 +63,8 @@ def test_ties_merge_into_the_first_row():
 
 
 @pytest.mark.parametrize("bad", [{"hypotheses": {"count": 0}}, {"search": {"population": 0}},
-                                 {"search": {"rounds": 0}}, {"hypotheses": {"colour": 1}}])
+                                 {"search": {"rounds": 0}}, {"search": {"refine_steps": -1}},
+                                 {"hypotheses": {"colour": 1}}])
 def test_bad_settings_are_config_errors(bad):
     with pytest.raises(ConfigError):
         config_from_dict(bad)

@@ -221,3 +221,22 @@ def test_an_arm_hidden_inside_the_silhouettes_is_found(tmp_path):
     track_sessions([src], [tmp_path / "off"], cfg.replace(search={"unexplained": 1.0}))
     off = evaluate(src, tmp_path / "off", frames=np.arange(2, 4)).link("l_fingertip")
     assert off.max_mm > 100.0, off
+
+
+def test_soft_refinement_brings_a_pose_a_few_degrees_off_closer(tmp_path):
+    """Gradient steps of the soft silhouette move a pose 3 degrees off every joint towards the truth."""
+    from torchtrack.search.refine import refine_pose
+
+    src = synthesize("twoarm", tmp_path / "src", frames=2, size=(320, 240), progress=False)
+    s = open_session(src)
+    model = s.load_model(node_budget=400)
+    root = torch.as_tensor(s.root_pose(), dtype=torch.float32)
+    truth = torch.as_tensor(_truth(src)[0], dtype=torch.float32)
+    sign = torch.tensor([(-1.0) ** j for j in range(model.n_dof)])
+    start = model.clamp(truth + math.radians(3.0) * sign)
+    q, losses = refine_pose(model, s.cameras, root, _silhouettes(s, 0), start, None, 10)
+    before = float((start - truth).abs().mean())
+    after = float((q - truth).abs().mean())
+    assert losses[-1] < losses[0]
+    assert after < 0.7 * before, (math.degrees(before), math.degrees(after))
+    assert bool(((q >= model.lower) & (q <= model.upper)).all())

@@ -313,6 +313,11 @@ class SearchSettings:
         min_views: the start frame is the first with an observed silhouette in at least this many
             cameras; the frames before it are predicted only.
         seed: seeds the search's random samples (a run is deterministic).
+        refine_steps: gradient steps of the soft silhouette (:mod:`torchtrack.search.refine`) on the
+            whole pose after the search's polish, about 0.15 s each; the result is kept only when the
+            search's own (hard) score does not get worse. 0 (the default) turns it off: the steps
+            bring the joints closer to the truth, but the hard score, which at its coarse grid can
+            rate the truth below the search's pose, mostly rejects them.
     """
 
     init: str = field(default="auto", metadata=_range(choices=("auto", "search", "given")))
@@ -332,6 +337,7 @@ class SearchSettings:
     unexplained: float = field(default=0.04, metadata=_range(0.0, 1.0, lo_open=True))
     min_views: int = field(default=2, metadata=_range(1, 1000))
     seed: int = field(default=0, metadata=_range(0, 2**31 - 1))
+    refine_steps: int = field(default=0, metadata=_range(0, 1000))
 
 
 @dataclass(frozen=True)

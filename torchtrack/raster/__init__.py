@@ -6,9 +6,10 @@
   projected box, without gradient, under every ``[selection] method``. It is the tracker's
   only visibility index.
 * :mod:`torchtrack.raster.soft` is the differentiable soft rasteriser
-  (:func:`soft_visibility`, :func:`model_soft_visibility`). It is not on the tracker's path; it
-  serves where its gradient does: scoring hypotheses in the pose search and the shape fit in
-  acquisition.
+  (:func:`soft_visibility`, :func:`model_soft_visibility`, and the soft silhouette
+  :func:`soft_coverage`, :func:`model_soft_coverage`). It is not on the tracker's path; it runs
+  where its gradient serves: the gradient refinement of the pose search's result
+  (:mod:`torchtrack.search.refine`, ``[search] refine_steps``).
 * :mod:`torchtrack.raster.meshes` holds what both take and return: the posed part meshes and
   :class:`VisibilityResult`.
 

@@ -1,7 +1,8 @@
-"""The differentiable soft rasteriser of the visibility index: not on the tracker's path.
+"""The differentiable soft rasteriser (visibility index, soft silhouette): off the tracker's path.
 
-It serves where its gradient does: scoring hypotheses in the pose search and the shape fit in
-acquisition. The tracker's SelectCameras takes its visibility index from the hard part-box
+It runs where its gradient serves: :func:`soft_coverage`, the soft silhouette of a pose, scores and
+refines the pose search's result against the observed silhouettes (:mod:`torchtrack.search.refine`,
+``[search] refine_steps``). The tracker's SelectCameras takes its visibility index from the hard part-box
 raster, :mod:`torchtrack.raster.part_box`. Both compute the paper's index (visible over
 unoccluded projected area, :mod:`torchtrack.raster`); this one with a SoftRas-style soft
 rasteriser written in plain torch, so that the index is differentiable in the vertex positions.

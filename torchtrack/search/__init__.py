@@ -24,8 +24,11 @@ one 3x3 closing. The score of a pose is, averaged over the cameras that see a si
 
 so 0 is a perfect fit and a part far outside the silhouette is pulled back towards it.
 
-This is the no-gradient scorer of many candidates; the differentiable soft rasteriser of
-:mod:`torchtrack.raster` serves the visibility index, where areas of one pose are needed.
+Which rasteriser runs where: the search's scorers (:mod:`torchtrack.search.scorers`) are hard and
+without gradient, for many candidates at once; the differentiable soft rasteriser
+(:mod:`torchtrack.raster.soft`) runs in :mod:`torchtrack.search.refine`, the optional gradient
+refinement of the found pose (``[search] refine_steps``); the tracker's visibility index is the hard
+part-box raster (:mod:`torchtrack.raster.part_box`).
 """
 
 from __future__ import annotations
@@ -35,11 +38,12 @@ from dataclasses import dataclass
 
 import torch
 
+from torchtrack.search.refine import refine_pose
 from torchtrack.search.scorers import Backdrop, HullScorer, SilhouetteScorer
 
 __all__ = [
     "SilhouetteScorer", "HullScorer", "Backdrop", "SearchResult", "search_pose", "reacquire_part", "part_tree",
-    "limb_dofs", "frame_scorers", "find_start",
+    "limb_dofs", "frame_scorers", "find_start", "refine_pose",
 ]
 
 
@@ -363,6 +367,12 @@ def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None
         q, score = pop[0].clone(), float(s[0])
     if score is None:
         score = float(scorer.score(q[None].to(model.lower))[0])
+    if settings.refine_steps > 0:  # the soft silhouette's gradient, kept where the hard score agrees
+        q_soft = refine_pose(model, scorer.cameras, scorer.root, scorer.observed, q.to(model.lower), None,
+                             settings.refine_steps)[0].detach().cpu().double()
+        s_soft = float(scorer.score(q_soft[None].to(model.lower))[0])
+        if s_soft <= score:
+            q, score = q_soft, s_soft
     # ambiguity: a runner-up that, with the rest of the pose as found, fits the silhouettes about as well
     alternatives = []
     for p, x in rivals.items():

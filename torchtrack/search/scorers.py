@@ -4,8 +4,9 @@
 on a coarse cell grid; :class:`HullScorer` compares the model's volume with the visual hull of the
 observed silhouettes. Both take a batch of poses ``(N, D)`` and return ``(N,)`` scores, lower
 better; a :class:`Backdrop` holds the parts that stay still while others are searched. These are
-no-gradient scorers of many candidates; the differentiable soft rasteriser of
-:mod:`torchtrack.raster` serves the visibility index, where areas of one pose are needed.
+hard scorers of many candidates, without gradient; the differentiable soft rasteriser
+(:mod:`torchtrack.raster.soft`) refines one pose in :mod:`torchtrack.search.refine`, and the
+tracker's visibility index is the hard part-box raster (:mod:`torchtrack.raster.part_box`).
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ class SilhouetteScorer:
             sil[c, :hc, :wc] = cell
             self.has_view[c] = bool(cell.any())
         self.silhouette, self.inside = sil, inside
+        #: the observed silhouettes as given (the soft refinement samples them on its own grid)
+        self.observed = [silhouettes[c] if c < len(silhouettes) else None for c in range(C)]
         self.area = sil.flatten(1).sum(1).double()
         from scipy import ndimage
 
