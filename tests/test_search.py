@@ -240,3 +240,23 @@ def test_soft_refinement_brings_a_pose_a_few_degrees_off_closer(tmp_path):
     assert losses[-1] < losses[0]
     assert after < 0.7 * before, (math.degrees(before), math.degrees(after))
     assert bool(((q >= model.lower) & (q <= model.upper)).all())
+
+
+def test_search_pose_refines_with_the_soft_silhouette(twoarm):
+    """With ``refine_steps`` the found pose moves to lower soft disagreement, and the reported score
+    is the hard score of the pose returned."""
+    from torchtrack.search.refine import refine_pose
+
+    s = open_session(twoarm)
+    model = s.load_model(node_budget=400)
+    root = torch.as_tensor(s.root_pose(), dtype=torch.float32)
+    sils = _silhouettes(s, 0)
+    scorer = SilhouetteScorer(model, s.cameras, root, sils, max_cells=QUIET.search.max_cells)
+    cheap = QUIET.search.__class__(**{**QUIET.search.__dict__, "population": 24, "rounds": 2, "passes": 1})
+    plain = search_pose(scorer, cheap)
+    refined = search_pose(scorer, cheap.__class__(**{**cheap.__dict__, "refine_steps": 4}))
+    assert not torch.equal(plain.q, refined.q)
+    _, before = refine_pose(model, s.cameras, root, sils, plain.q.float(), None, 0)
+    _, after = refine_pose(model, s.cameras, root, sils, refined.q.float(), None, 0)
+    assert float(after[0]) < float(before[0])
+    assert refined.score == pytest.approx(float(scorer.score(refined.q[None].float())[0]))

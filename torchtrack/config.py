@@ -313,11 +313,12 @@ class SearchSettings:
         min_views: the start frame is the first with an observed silhouette in at least this many
             cameras; the frames before it are predicted only.
         seed: seeds the search's random samples (a run is deterministic).
-        refine_steps: gradient steps of the soft silhouette (:mod:`torchtrack.search.refine`) on the
-            whole pose after the search's polish, about 0.15 s each; the result is kept only when the
-            search's own (hard) score does not get worse. 0 (the default) turns it off: the steps
-            bring the joints closer to the truth, but the hard score, which at its coarse grid can
-            rate the truth below the search's pose, mostly rejects them.
+        refine_steps: gradient steps of the soft silhouette's disagreement with the observed one
+            (:mod:`torchtrack.search.refine`) on the whole found pose, about 0.15 s each on one
+            core; the pose of the lowest disagreement is kept. It refines below the search's cell
+            grid, which the tracker's settle updates also do from the contours; 0 (the default) saves
+            its time, 6-10 where the start must be close before the first update (a wide lens, a
+            fast first movement).
     """
 
     init: str = field(default="auto", metadata=_range(choices=("auto", "search", "given")))

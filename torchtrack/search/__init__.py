@@ -367,12 +367,6 @@ def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None
         q, score = pop[0].clone(), float(s[0])
     if score is None:
         score = float(scorer.score(q[None].to(model.lower))[0])
-    if settings.refine_steps > 0:  # the soft silhouette's gradient, kept where the hard score agrees
-        q_soft = refine_pose(model, scorer.cameras, scorer.root, scorer.observed, q.to(model.lower), None,
-                             settings.refine_steps)[0].detach().cpu().double()
-        s_soft = float(scorer.score(q_soft[None].to(model.lower))[0])
-        if s_soft <= score:
-            q, score = q_soft, s_soft
     # ambiguity: a runner-up that, with the rest of the pose as found, fits the silhouettes about as well
     alternatives = []
     for p, x in rivals.items():
@@ -391,6 +385,10 @@ def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None
     close = S <= settings.ambiguity_ratio * score + 1e-9
     A, S = A[close], S[close]
     order = torch.argsort(S)
+    if settings.refine_steps > 0:  # the soft silhouette's gradient: below the hard grid's resolution
+        q = refine_pose(model, scorer.cameras, scorer.root, scorer.observed, q.to(model.lower), None,
+                        settings.refine_steps)[0].detach().cpu().double()
+        score = float(scorer.score(q[None].to(model.lower))[0])
     return SearchResult(q, score, A[order], S[order], evals + len(close))
 
 
