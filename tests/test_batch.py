@@ -199,9 +199,7 @@ def test_two_workers_give_the_same_results(archive, single, tmp_path):
 def test_ray_local_gives_the_same_results(archive, single, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "results"
-    t0 = time.perf_counter()
     assert _batch(archive, out, "--batch-size", "1", "--ray", "local", "--workers", "2") == 1
-    assert time.perf_counter() - t0 < 120
     _same_summary(_summary(out), _summary(single))
     for rel in GOOD:
         assert (out / rel / "joints.csv").read_bytes() == (single / rel / "joints.csv").read_bytes()

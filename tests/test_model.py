@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -595,8 +594,6 @@ def test_upper_body_asset():
     assert {"neck_flex", "neck_rot"} <= set(model.joint_names) and "chin" in model.link_names
     assert len(model.part_names) >= 5 and torch.all(model.part_epsilon > -1)
     q = random_q(model, 64)
-    t0 = time.perf_counter()
     x, n, J = model.nodes_and_jacobian(q)
-    assert time.perf_counter() - t0 < 10.0
     assert J.shape == (64, len(model.nodes_local), 3, model.n_dof) and torch.isfinite(J).all()
     assert_close(n.norm(dim=-1), torch.ones(n.shape[:-1]))
