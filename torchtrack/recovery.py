@@ -221,6 +221,38 @@ def _excess(frac: torch.Tensor) -> float:
     return float(f[min(1, len(f) - 1)]) if len(f) else 0.0
 
 
+def _explain_limbs(views: FrameViews, src: int, S, q: torch.Tensor, limbs: list[int], before: float, like):
+    """Search the limbs one by one, greedily: each round searches every limb not yet moved from the
+    pose so far and keeps the one that fits best, until the silhouettes are explained or no search
+    fits better (two limbs can both be wrong, and one alone then explains little).
+
+    Returns:
+        the score of ``q``, the best found as (limbs moved, score, pose) or None, and its unexplained
+        fraction (:func:`_excess`).
+    """
+    from torchtrack.search import reacquire_part
+
+    scorer, hull = views.scorer(src), views.hull(src)
+    score = float(scorer.score(q[None].to(like))[0])
+    best, after, moved, q_cur, s_cur = None, before, [], q, score
+    while len(moved) < len(limbs):
+        round_best = None
+        for p in [x for x in limbs if x not in moved]:
+            res = reacquire_part(scorer, S, q_cur, p, hull=hull)
+            s_new = float(scorer.score(res.q[None].to(like))[0])
+            if round_best is None or s_new < round_best[1]:
+                round_best = (p, s_new, res.q)
+        if round_best is None or round_best[1] >= s_cur:
+            break
+        moved.append(round_best[0])
+        q_cur, s_cur = round_best[2], round_best[1]
+        best = (list(moved), s_cur, q_cur)
+        after = _excess(scorer.coarse.unexplained(q_cur[None].to(like))[0])
+        if after <= S.unexplained:
+            break
+    return score, best, after
+
+
 def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], views: FrameViews, notes, k: int,
             memory: LossMemory, rows=None):
     """Search the limbs of every tracked element whose model leaves part of the silhouettes unexplained.
@@ -230,8 +262,9 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
     never sees it; the true arm's pixels are left uncovered instead. When more than ``[search]
     unexplained`` of the silhouette is uncovered (:meth:`SilhouetteScorer.unexplained` on the grid of
     half the cells, in the second worst camera), every limb (a child part of a root part, with its subtree) is searched
-    again with the rest of the pose kept (:func:`~torchtrack.search.reacquire_part`), and the pose
-    that fits best is taken when it fits better than the estimate and explains the silhouettes.
+    again with the rest of the pose kept (:func:`~torchtrack.search.reacquire_part`), greedily, one
+    limb after another while each fits better (two limbs may both be wrong), and the pose found is
+    taken when it explains the silhouettes.
     Otherwise the search is tried again after ``[search] retry_frames`` times the number of failures
     in a row, and the element keeps its status: the check triggers a search and is no verdict, since
     a silhouette may hold more than the subject (a shadow, a chair).
@@ -243,7 +276,7 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
         the new state and, per element, the events of this frame (``reacquired`` or ``search failed``,
         with ``reason`` ``"unexplained silhouette"``, the limb, the score and the unexplained fraction).
     """
-    from torchtrack.search import limb_dofs, part_tree, reacquire_part
+    from torchtrack.search import limb_dofs, part_tree
 
     S = tracker.config.search
     events: list[list[dict]] = [[] for _ in status]
@@ -266,34 +299,29 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
             before = _excess(views.coarse(src).unexplained(q[None].to(u))[0])
             score, best, after = None, None, before
             if before > S.unexplained:
-                scorer, hull = views.scorer(src), views.hull(src)
-                score = float(scorer.score(q[None].to(u))[0])
-                for p in limbs:
-                    res = reacquire_part(scorer, S, q, p, hull=hull)
-                    s_new = float(scorer.score(res.q[None].to(u))[0])
-                    if best is None or s_new < best[1]:
-                        best = (p, s_new, res.q)
-                if best is not None:
-                    after = _excess(scorer.coarse.unexplained(best[2][None].to(u))[0])
+                score, best, after = _explain_limbs(views, src, S, q, limbs, before, u)
             done[key] = (before, score, best, after)
         before, score, best, after = done[key]
         if before <= S.unexplained:
             memory.explained(b)
             continue
         event = {"frame": k, "reason": "unexplained silhouette", "unexplained": round(before, 4)}
-        if best is not None and best[1] < score and after <= S.unexplained:
-            p, s_new, q_new = best
-            _resume(u, P, P_start, b, limb_dofs(tracker.model, p)[1], q_new, S.start_q_std)  # p: a limb's root
+        if best is not None and after <= S.unexplained:
+            found, s_new, q_new = best
+            dofs = sorted({j for p in found for j in limb_dofs(tracker.model, p)[1]})  # limbs' roots
+            _resume(u, P, P_start, b, dofs, q_new, S.start_q_std)
             memory.explained(b)
-            event.update(part=names[p], event="reacquired", score=round(s_new, 5), unexplained_after=round(after, 4))
-            notes[b].append(f"{names[p]}: searched again, {100 * before:.0f}% of the silhouette was unexplained")
-            if not memory.held(b, p, k):
+            part = ", ".join(names[p] for p in found)
+            event.update(part=part, event="reacquired", score=round(s_new, 5), unexplained_after=round(after, 4))
+            notes[b].append(f"{part}: searched again, {100 * before:.0f}% of the silhouette was unexplained")
+            if not all([memory.held(b, p, k) for p in found]):  # every limb noted
                 status[b] = "lost"
-                notes[b].append(f"{names[p]}: searched again one frame after its last search")
+                notes[b].append(f"{part}: searched again one frame after the last search")
         else:  # the check triggers a search, it is no verdict: a silhouette may hold more than the subject
             tries = memory.failed_again(b, -1)
             memory.failed(b, -1, k + S.retry_frames * tries)
-            event.update(part=names[best[0]] if best is not None else "", event="search failed", score=round(score, 5))
+            event.update(part=", ".join(names[p] for p in best[0]) if best is not None else "", event="search failed",
+                         score=round(score, 5))
             notes[b].append(f"{100 * before:.0f}% of the silhouette unexplained; no limb's search explains it")
         events[b].append(event)
     return EKFState(u, P), events
