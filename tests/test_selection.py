@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -104,20 +105,20 @@ def test_visible_cameras_are_ordered_by_observability_and_degenerate_views_dropp
         [True, False, True, False], [True, False, True, False]]  # fmt: skip
     # a visible camera whose view of the predicted motion is degenerate (below 10 % of the best),
     # beyond the two most observant ones
-    m = select_cameras(vi, s, observability=oi, min_observability=0.1, keep_observant=2)
+    m = select_cameras(vi, replace(s, min_observability=0.1, keep_observant=2), observability=oi)
     assert m[0].T.tolist() == [[True, False, True, False], [True, False, True, False]]
-    m = select_cameras(vi, s, observability=oi, min_observability=0.9, keep_observant=2)
+    m = select_cameras(vi, replace(s, min_observability=0.9, keep_observant=2), observability=oi)
     assert m[0].T.tolist() == [[True, False, True, False], [True, False, True, False]]
-    m = select_cameras(vi, s, observability=oi, min_observability=0.9, keep_observant=1)
+    m = select_cameras(vi, replace(s, min_observability=0.9, keep_observant=1), observability=oi)
     assert m[0].T.tolist() == [[False, False, True, False], [True, False, False, False]]
     # by default three cameras are kept: with three visible, nothing is degenerate
-    m = select_cameras(vi, s, observability=oi, min_observability=0.9)
+    m = select_cameras(vi, replace(s, min_observability=0.9), observability=oi)
     assert torch.equal(m, vi >= 0.2)
     # "visible" orders by visibility and ignores the observability
     s3 = SelectionSettings(method="visible", max_cameras=2)
     assert select_cameras(vi, s3, observability=oi)[0, :, 0].tolist() == [True, False, True, False]
     # no motion at all: nothing is degenerate relative to anything, every visible camera stays
-    m0 = select_cameras(vi, s, observability=torch.zeros_like(oi), min_observability=0.1)
+    m0 = select_cameras(vi, replace(s, min_observability=0.1), observability=torch.zeros_like(oi))
     assert torch.equal(m0, vi >= 0.2)
 
 

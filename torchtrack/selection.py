@@ -93,23 +93,20 @@ def select_cameras(
     settings,
     *,
     observability: torch.Tensor | None = None,
-    min_observability: float = 0.0,
-    keep_observant: int = 3,
     previous: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The cameras selected by every part.
 
     Args:
         visibility: (B, C, P) visibility indices of the predicted state.
-        settings: :class:`~torchtrack.config.SelectionSettings`.
+        settings: :class:`~torchtrack.config.SelectionSettings`: the method, ``min_visibility``,
+            ``max_cameras``, ``release_visibility``, and for ``"active"`` ``min_observability`` (a visible
+            camera whose observability is below this fraction of the part's most observant visible
+            camera, a degenerate view of the predicted motion, is dropped; 0 keeps them all) and
+            ``keep_observant`` (this many of a part's most observant visible cameras are never dropped
+            as degenerate).
         observability: (B, C, P) observability indices; ``"active"`` orders the visible cameras by it
             (without it, by visibility) and keeps the best ``max_cameras``.
-        min_observability: ``"active"`` also drops a visible camera whose observability is below this
-            fraction of the part's most observant visible camera (a degenerate view of the predicted
-            motion). 0 keeps them all.
-        keep_observant: this many of a part's most observant visible cameras are never dropped as
-            degenerate (the paper's three orthogonal views; with fewer, depth along a view is weakly
-            constrained, and the ablation shows dropping one of three cameras costs accuracy).
         previous: (B, C, P) the cameras selected at the previous frame: ``"active"`` keeps them visible
             while their visibility index stays at least ``release_visibility`` (hysteresis: a part
             sliding behind another keeps a view that still constrains it).
@@ -132,11 +129,11 @@ def select_cameras(
     if settings.method == "active" and previous is not None and previous.shape == vi.shape:
         visible = visible | (previous & (vi >= min(settings.release_visibility, settings.min_visibility)))
     active = settings.method == "active" and observability is not None
-    if active and min_observability > 0:
+    if active and settings.min_observability > 0:
         oi = torch.where(visible, observability.to(vi.dtype), torch.full_like(vi, -1.0))
         best = oi.amax(1, keepdim=True)
         rank = torch.argsort(torch.argsort(-oi, dim=1, stable=True), dim=1)
-        visible = visible & ((oi >= min_observability * best) | (rank < keep_observant))
+        visible = visible & ((oi >= settings.min_observability * best) | (rank < settings.keep_observant))
     C = vi.shape[1]
     m = min(settings.max_cameras, C)
     if m < C:
@@ -164,9 +161,6 @@ class CameraSelector:
         grid: samples per side of each part's box (default: the settings' ``raster_grid``).
         max_faces_per_part: mesh decimation of the visibility raster.
         bins: angular sectors of the outlines of the observability index.
-        min_observability: see :func:`select_cameras` (default: the settings' ``min_observability``).
-        keep_observant: see :func:`select_cameras` (default: the settings' ``keep_observant``; with
-            that many cameras or fewer nothing is dropped as degenerate).
     """
 
     def __init__(
@@ -179,16 +173,9 @@ class CameraSelector:
         grid: int | None = None,
         max_faces_per_part: int = 1000,
         bins: int = 64,
-        min_observability: float | None = None,
-        keep_observant: int | None = None,
     ) -> None:
         self.model, self.cameras, self.settings, self.root = model, cameras, settings, root
         self.grid = int(settings.raster_grid if grid is None else grid)
-        if min_observability is None:
-            min_observability = settings.min_observability
-        if keep_observant is None:
-            keep_observant = settings.keep_observant
-        self.min_observability, self.keep_observant = float(min_observability), int(keep_observant)
         self.max_faces_per_part, self.bins = max_faces_per_part, bins
         self._meshes = None
         self._previous: torch.Tensor | None = None  # the last frame's choice (visibility hysteresis)
@@ -228,7 +215,6 @@ class CameraSelector:
         if current is not None and current.uv.shape[0] == q.shape[0]:
             with torch.no_grad():
                 oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1], bins=self.bins)
-        mask = select_cameras(vi, sel, observability=oi, min_observability=self.min_observability,
-                              keep_observant=self.keep_observant, previous=self._previous)  # fmt: skip
+        mask = select_cameras(vi, sel, observability=oi, previous=self._previous)
         self._previous = mask
         return mask, vi, oi
