@@ -129,11 +129,8 @@ def match_points(
         The :class:`Matches`.
     """
     B, C, S = obs.mask.shape
-    if torch.is_tensor(eps_scale) and eps_scale.ndim > 0:  # one scale per batch element
-        scale = eps_scale.to(part_epsilon).reshape(-1, 1).expand(B, 1)
-        eps = (part_epsilon.unsqueeze(0) * scale).to(obs.z)[:, node_part]  # (B, N)
-    else:
-        eps = (part_epsilon * eps_scale).to(obs.z)[node_part]  # (N,)
+    scale = torch.as_tensor(eps_scale, dtype=part_epsilon.dtype, device=part_epsilon.device).reshape(-1, 1)
+    eps = (part_epsilon.unsqueeze(0) * scale.expand(B, 1)).to(obs.z)[:, node_part]  # (B, N)
     cand = appearance.contour  # (B, C, N)
     if camera_mask is not None:
         cand = cand & camera_mask[:, :, node_part]
@@ -155,7 +152,7 @@ def match_points(
             order = torch.sort(cand_c.to(torch.int8), dim=-1, descending=True, stable=True).indices[:, :Nc]
             uv_c = torch.gather(appearance.uv[sl, c], 1, order.unsqueeze(-1).expand(-1, Nc, 2))
             n_c = torch.gather(appearance.n_cam[sl, c], 1, order.unsqueeze(-1).expand(-1, Nc, 3))
-            eps_c = eps[order] if eps.ndim == 1 else torch.gather(eps[sl], 1, order)
+            eps_c = torch.gather(eps[sl], 1, order)
             eps_c = torch.where(torch.gather(cand_c, 1, order), eps_c, 2.0)  # padding: n . k_z >= 2 never holds
             centre = uv_c.mean(1, keepdim=True)
             z_c, u_c = obs.z[sl, c] - centre, uv_c - centre
@@ -165,9 +162,8 @@ def match_points(
             d = (best + (z_c * z_c).sum(-1)).clamp_(min=0.0).sqrt_()
             node[sl, c] = torch.gather(order, 1, idx)
             distance[sl, c] = torch.where(best < 0.5 * big, d, float("inf"))
-    if torch.is_tensor(max_distance_px) and max_distance_px.ndim > 0:
-        max_distance_px = max_distance_px.to(distance).reshape(-1, 1, 1).expand(B, 1, 1)
-    valid = obs.mask & (distance <= max_distance_px)
+    max_distance = torch.as_tensor(max_distance_px, dtype=distance.dtype, device=distance.device)
+    valid = obs.mask & (distance <= max_distance.reshape(-1, 1, 1).expand(B, 1, 1))
     node = torch.where(valid, node, torch.zeros_like(node))
     uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))
     n_m = torch.gather(appearance.n_cam, 2, node.unsqueeze(-1).expand(B, C, S, 3))

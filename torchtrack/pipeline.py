@@ -290,7 +290,6 @@ def track_sessions(
     backgrounds = [
         [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
     ]
-    # equal configs take the tracker's unbatched paths: per-batch settings become tensors only where they differ
     # K hypotheses of every session: K rows of the batch sharing its image source
     K = config.hypotheses.count
     group = torch.arange(len(sessions)).repeat_interleave(K)

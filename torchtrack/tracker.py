@@ -52,8 +52,8 @@ __all__ = ["FrameReport", "Tracker", "FrameSource", "initial_state", "PER_BATCH_
 FrameSource = Callable[[int], Sequence[Sequence[torch.Tensor | str]]]
 
 #: The settings that may differ between the batch elements of one :class:`Tracker`, per config group.
-#: They enter the filter and the matching as (B,) tensors (or the evidence as one extraction per
-#: distinct value); every other setting is shared by the whole batch.
+#: They enter the filter and the matching as (B,) tensors, whether or not the elements agree (and the
+#: evidence as one extraction per distinct value); every other setting is shared by the whole batch.
 PER_BATCH_SETTINGS: dict[str, tuple[str, ...]] = {
     "filter": (
         "damping", "acc_std", "meas_std_px", "init_q_std", "init_qdot_std", "gate_chi2", "lost_nis", "lost_support",
@@ -88,13 +88,13 @@ def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
     return configs[0]
 
 
-def _per_batch(configs: Sequence[TrackerConfig], group: str, key: str, like: torch.Tensor, *, square=False):
-    """One setting over the batch: a float when every element has the same value (the unbatched code
-    path), else a (B,) tensor in the dtype and on the device of ``like``."""
+def _per_batch(
+    configs: Sequence[TrackerConfig], group: str, key: str, like: torch.Tensor, *, square=False
+) -> torch.Tensor:
+    """(B,) one setting over the batch (squared with ``square``), in the dtype and on the device of
+    ``like``, whether or not the elements agree."""
     values = [getattr(getattr(cfg, group), key) for cfg in configs]
     values = [float(v) ** 2 if square else float(v) for v in values]
-    if all(v == values[0] for v in values):
-        return values[0]
     return torch.tensor(values, dtype=like.dtype, device=like.device)
 
 
@@ -223,19 +223,16 @@ class Tracker:
         acc_var = _per_batch(self.configs, "filter", "acc_std", like, square=True)
         # per-batch values enter discretize as (B, D): a (B,) tensor would read as one value per dof
         self.Phi, self.Qd = discretize(
-            1.0 / self.fps, D, damping=c if isinstance(c, float) else c[:, None].expand(B, D),
-            q_acc_var=acc_var if isinstance(acc_var, float) else acc_var[:, None].expand(B, D),
+            1.0 / self.fps, D, damping=c[:, None].expand(B, D), q_acc_var=acc_var[:, None].expand(B, D),
             dtype=dtype, device=device,
         )
         self.meas_var = _per_batch(self.configs, "filter", "meas_std_px", like, square=True)
         self.gate_chi2 = _per_batch(self.configs, "filter", "gate_chi2", like)
         self.lost_nis = _per_batch(self.configs, "filter", "lost_nis", like)
         self.lost_support = [cfg.filter.lost_support for cfg in self.configs]
-        # Huber thresholds for the update: None when no element reweights, 0 (plain least squares) as infinity
+        # Huber thresholds of the update, 0 (plain least squares) as infinity
         huber = _per_batch(self.configs, "filter", "huber", like)
-        if torch.is_tensor(huber):
-            huber = torch.where(huber > 0, huber, torch.full_like(huber, float("inf")))
-        self.huber = huber if torch.is_tensor(huber) or huber > 0 else None
+        self.huber = torch.where(huber > 0, huber, torch.full_like(huber, float("inf")))
         self.offset_var = _per_batch(self.configs, "filter", "common_offset_std_px", like, square=True)
         self.search_damping = _per_batch(self.configs, "filter", "search_damping", like)
         self.eps_scale = _per_batch(self.configs, "matching", "eps_scale", like)
@@ -452,7 +449,7 @@ class Tracker:
         internal contours: the rows of a group share the offset of ``[filter] common_offset_std_px``.
         """
         m = self.config.matching
-        var = self.meas_var if isinstance(self.meas_var, float) else self.meas_var.unsqueeze(-1)  # float or (B, 1)
+        var = self.meas_var.unsqueeze(-1)  # (B, 1)
         D = self.model.n_dof
 
         def measure(u: torch.Tensor):
@@ -735,14 +732,12 @@ def initial_state(
     if len(configs) != q0.shape[0]:
         raise ValueError(f"{len(configs)} configs for {q0.shape[0]} start states")
 
-    def var(key: str):
-        v = _per_batch(configs, "filter", key, q0, square=True)
-        return v if isinstance(v, float) else v.unsqueeze(-1)  # (B, 1) broadcasts over the dofs
+    def var(key: str) -> torch.Tensor:
+        return _per_batch(configs, "filter", key, q0, square=True).unsqueeze(-1)  # (B, 1): over the dofs
 
     q_var = var("init_q_std")
     if q_std is not None:
         std = torch.as_tensor(q_std, dtype=q0.dtype, device=q0.device)
-        base = torch.as_tensor(q_var, dtype=q0.dtype, device=q0.device).expand(q0.shape[0], 1)
-        q_var = torch.where(torch.isnan(std)[:, None], base, (std**2)[:, None])
+        q_var = torch.where(torch.isnan(std)[:, None], q_var, (std**2)[:, None])
     s = EKFState.from_prior(q0, q_var=q_var, q_dot_var=var("init_qdot_std"))
     return s.u, s.P
