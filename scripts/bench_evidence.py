@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a sourc
 
 from torchtrack.evidence import (  # noqa: E402
     BackgroundModel,
-    EvidenceConfig,
+    EvidenceSettings,
     canny_on_outline,
     contour_normals_2d,
     contour_plane_normals,
@@ -118,10 +118,10 @@ def main() -> None:
     torch.set_num_threads(1)
     frames, models, rois = _cameras()
     K = torch.tensor([[800.0, 0, 319.5], [0, 800.0, 239.5], [0, 0, 1]])
-    cfg = EvidenceConfig()
+    cfg = EvidenceSettings()
     full_rois = [None] * 3
     pad_rois = [
-        (r[0] - cfg.roi_pad, r[1] - cfg.roi_pad, r[2] + cfg.roi_pad, r[3] + cfg.roi_pad) for r in rois
+        (r[0] - cfg.roi_pad_px, r[1] - cfg.roi_pad_px, r[2] + cfg.roi_pad_px, r[3] + cfg.roi_pad_px) for r in rois
     ]
     masks = [subtract_background(f, m)[1] for f, m in zip(frames, models)]
     print(f"subject coverage: {100 * float(sum(m.float().mean() for m in masks)) / 3:.1f}% of the image; "
@@ -132,7 +132,7 @@ def main() -> None:
     def stage_evidence(roi_list):
         return lambda: [extract_evidence(f, m, K, r, cfg) for f, m, r in zip(frames, models, roi_list)]
 
-    cfg_kornia = EvidenceConfig(canny_method="kornia", canny_mkldnn=True)
+    cfg_kornia = EvidenceSettings(canny_method="kornia", canny_mkldnn=True)
 
     def stage_evidence_kornia_full():
         return [extract_evidence(f, m, K, None, cfg_kornia) for f, m in zip(frames, models)]
@@ -162,7 +162,7 @@ def main() -> None:
         out = []
         for (p, w) in refined:
             curve = fit_closed_curve(p, w, cfg.smoothness_px, ctrl_spacing_px=cfg.ctrl_spacing_px)
-            z, t = curve.sample(cfg.sample_spacing_px)
+            z, t = curve.sample(cfg.contour_spacing_px)
             out.append(contour_plane_normals(z, t, K))
         return out
 

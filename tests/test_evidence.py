@@ -12,7 +12,7 @@ from scipy import ndimage
 from torchtrack.errors import ConfigError
 from torchtrack.evidence import (
     BackgroundModel,
-    EvidenceConfig,
+    EvidenceSettings,
     canny_on_outline,
     contour_normals_2d,
     contour_plane_normals,
@@ -195,7 +195,7 @@ def test_roi_equals_full_frame():
     assert torch.equal(d_roi[y0:y1, x0:x1], d_full[y0:y1, x0:x1])
     assert not m_roi[:y0].any() and not m_roi[y1:].any() and float(d_roi[:, :x0].abs().sum()) == 0
     K = camera_K(dtype=torch.float32)
-    cfg = EvidenceConfig(roi_pad=0)
+    cfg = EvidenceSettings(roi_pad_px=0)
     ev_full = extract_evidence(frame, model, K, None, cfg)
     ev_roi = extract_evidence(frame, model, K, roi, cfg)
     assert ev_roi.roi == roi and ev_full.num_points == ev_roi.num_points > 0
@@ -212,7 +212,7 @@ def test_empty_silhouette():
     ev = extract_evidence(frame, model, camera_K(), None)
     assert ev.empty and ev.z.shape == (0, 2) and ev.k_z.shape == (0, 3) and ev.weights.shape == (0,)
     # an ROI entirely outside the image is empty too
-    ev = extract_evidence(frame, model, camera_K(), (200, 200, 300, 300), EvidenceConfig(roi_pad=0))
+    ev = extract_evidence(frame, model, camera_K(), (200, 200, 300, 300), EvidenceSettings(roi_pad_px=0))
     assert ev.empty
     assert trace_contours(mask) == ([], [])
     with pytest.raises(ConfigError):
@@ -572,7 +572,7 @@ def test_pipeline_sphere_k_z():
     n_true = -q * d + math.sqrt(1 - q**2) * e
     assert float((ev.k_z.double() * n_true).sum(-1).min()) > 0.999
     # a silhouette cut by the ROI gets no weight along the cut
-    ev_cut = extract_evidence(frame, model, K.float(), (40, 20, 110, 110), EvidenceConfig(roi_pad=0))
+    ev_cut = extract_evidence(frame, model, K.float(), (40, 20, 110, 110), EvidenceSettings(roi_pad_px=0))
     cut = ev_cut.z[:, 0] > 108.5
     assert bool(cut.any()) and float(ev_cut.weights[cut].mean()) < 0.05
     evs = extract_evidence_multi([frame, frame], [model, model], torch.stack((K, K)).float())
@@ -580,11 +580,17 @@ def test_pipeline_sphere_k_z():
 
 
 def test_config_errors():
-    with pytest.raises(ConfigError, match="unknown evidence setting 'nope'"):
-        EvidenceConfig.from_dict({"nope": 1})
-    with pytest.raises(ConfigError):
-        EvidenceConfig(refine_step=0)
-    assert EvidenceConfig.from_dict({"roi_pad": 4}).roi_pad == 4
+    from torchtrack.config import config_from_dict
+
+    with pytest.raises(ConfigError, match="unknown key 'nope' in \\[evidence\\]"):
+        config_from_dict({"evidence": {"nope": 1}})
+    with pytest.raises(ConfigError, match="refine_step_px"):
+        EvidenceSettings(refine_step_px=0)
+    with pytest.raises(ConfigError, match="canny_method"):
+        EvidenceSettings(canny_method="sobel")
+    with pytest.raises(ConfigError, match="canny_low"):
+        EvidenceSettings(canny_low=0.5, canny_high=0.2)
+    assert config_from_dict({"evidence": {"roi_pad_px": 4}}).evidence.roi_pad_px == 4
     with pytest.raises(ConfigError):
         fit_closed_curve(torch.zeros(3, 2))
     with pytest.raises(ConfigError):

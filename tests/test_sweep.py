@@ -224,7 +224,7 @@ def test_batched_settings_equal_single_runs(sessions, tmp_path):
     """With the region of interest the whole frame (no union effect), each element of a batch of
     settings x sessions gives the results of its setting tracked alone, in float64."""
     a, b = sessions
-    base = QUIET.replace(evidence={"roi_margin_px": 10000})
+    base = QUIET.replace(appearance={"roi_margin_px": 10000})
     cfgs = [
         base,
         base.replace(filter={"acc_std": 20.0, "damping": 3.0, "meas_std_px": 2.0, "init_q_std": 0.04,

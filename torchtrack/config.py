@@ -1,16 +1,18 @@
 """Tracker settings: small frozen dataclasses, loaded from TOML files in ``configs/``.
 
-A config file has one table per settings group (``[filter]``, ``[evidence]``,
+A config file has one table per settings group (``[filter]``, ``[appearance]``, ``[evidence]``,
 ``[matching]``, ``[selection]``, ``[model]``, ``[output]``, ``[search]``, ``[hypotheses]``). Every key is optional; an
 unknown table or key, a value of the wrong type or outside its range is a
 :class:`~torchtrack.errors.ConfigError` naming the file and the key, raised before any
-work starts. The config actually used is written back into every run folder.
+work starts. A key of :data:`MOVED_KEYS` still loads from its old table, with a deprecation
+warning. The config actually used is written back into every run folder.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ from torchtrack.errors import ConfigError
 
 __all__ = [
     "FilterSettings",
+    "AppearanceSettings",
     "EvidenceSettings",
     "MatchingSettings",
     "SelectionSettings",
@@ -87,30 +90,69 @@ class FilterSettings:
 
 
 @dataclass(frozen=True)
+class AppearanceSettings:
+    """SynthesizeAppearance: the model's nodes projected into every camera, their visibility and
+    occluding contours, and the region of interest around them.
+
+    Attributes:
+        roi_margin_px: margin around the projected model's bounding box, pixels.
+        occlusion_tol_m: depth tolerance of the node visibility test, metres.
+        exact_self_occlusion: decide the rim nodes that the coarse depth buffer hides behind their own
+            part by casting the camera's ray against the part's triangles (the buffer hides the rims of
+            a limb inclined towards the camera). Off by default: it costs about 10 % of a frame; on
+            mocap it lowered the left fingertip's mean error by a third.
+    """
+
+    roi_margin_px: int = field(default=40, metadata=_range(0, 10000))
+    occlusion_tol_m: float = field(default=0.03, metadata=_range(0.0, 10.0))
+    exact_self_occlusion: bool = False
+
+
+@dataclass(frozen=True)
 class EvidenceSettings:
-    """Background subtraction, occluding contours and the smooth 2D contour model.
+    """Image evidence of every camera: background subtraction, occluding contours, the smooth 2D
+    contour model and the contour planes k_z (:func:`torchtrack.evidence.extract_evidence`).
+
+    Constructed directly, the settings are checked as a config file's are (a
+    :class:`~torchtrack.errors.ConfigError` names the key).
 
     Attributes:
         k_sigma: silhouette threshold in units of the background noise
             (threshold = k_sigma * sqrt(2) * sigma + margin).
         margin: constant added to the threshold, grey levels in [0, 1].
-        roi_margin_px: margin around the projected model's bounding box, pixels.
         min_area_px: silhouette components smaller than this many pixels are dropped.
         use_canny: weigh contour points by the support of Canny edges on the outline.
-        canny_low: Canny hysteresis low threshold.
+        canny_low: Canny hysteresis low threshold (of kornia's unnormalised Sobel magnitude).
         canny_high: Canny hysteresis high threshold.
         unsupported_weight: weight of contour points without a Canny edge nearby.
         refine_radius_px: half-length of the sub-pixel search profile along the normal, pixels.
         smoothness_px: smoothing length of the closed contour curve, pixels.
         ctrl_spacing_px: control-point spacing of the contour curve, pixels.
         contour_spacing_px: arc-length spacing of the contour samples z, pixels.
+        roi_pad_px: pixels added on every side of a camera's region of interest (the projected model's
+            box, see ``[appearance] roi_margin_px``) before its silhouette is extracted.
+        clean: morphological clean-up and small-component removal of the silhouette.
+        min_area_fraction: silhouette components smaller than this fraction of the largest are dropped.
+        trim_half_contrast: make the silhouette the half-coverage region (boundary pixels whose
+            difference is below half that of their foreground neighbours are dropped).
+        canny_sigma_px: standard deviation of Canny's Gaussian blur, pixels.
+        canny_tolerance_px: Canny edges farther than this from the outline are discarded, pixels.
+        canny_mkldnn: let Canny's convolutions use oneDNN (slower on one core for ROI-sized inputs).
+        canny_method: ``"band"`` (Canny evaluated on the outline's band only) or ``"kornia"`` (on the
+            whole region).
+        refine_step_px: sampling step of the sub-pixel search profile, pixels.
+        min_contrast: least foreground/background contrast of a refined contour point, grey levels in
+            [0, 1]; 0 takes the background model's threshold.
+        normal_window: half-width, in contour points, of the polyline's tangent estimate.
+        min_contour_points: contours of fewer boundary cracks are ignored.
+        include_holes: also use the contours of holes in the silhouette (their outward normal points
+            into the hole).
         workers: threads extracting the cameras' evidence in parallel (1: in the tracking thread). The
             results do not depend on it.
     """
 
     k_sigma: float = field(default=4.0, metadata=_range(0.0, 100.0, lo_open=True))
     margin: float = field(default=0.02, metadata=_range(0.0, 1.0))
-    roi_margin_px: int = field(default=40, metadata=_range(0, 10000))
     min_area_px: int = field(default=20, metadata=_range(0, 10**7))
     use_canny: bool = True
     canny_low: float = field(default=0.1, metadata=_range(0.0, 100.0, lo_open=True))
@@ -120,18 +162,28 @@ class EvidenceSettings:
     smoothness_px: float = field(default=2.0, metadata=_range(0.0, 1000.0))
     ctrl_spacing_px: float = field(default=3.0, metadata=_range(0.25, 100.0))
     contour_spacing_px: float = field(default=3.0, metadata=_range(0.25, 50.0))
+    roi_pad_px: int = field(default=12, metadata=_range(0, 10000))
+    clean: bool = True
+    min_area_fraction: float = field(default=0.02, metadata=_range(0.0, 1.0))
+    trim_half_contrast: bool = True
+    canny_sigma_px: float = field(default=1.0, metadata=_range(0.0, 100.0, lo_open=True))
+    canny_tolerance_px: int = field(default=2, metadata=_range(0, 1000))
+    canny_mkldnn: bool = False
+    canny_method: str = field(default="band", metadata=_range(choices=("band", "kornia")))
+    refine_step_px: float = field(default=0.25, metadata=_range(0.0, 50.0, lo_open=True))
+    min_contrast: float = field(default=0.0, metadata=_range(0.0, 1.0))
+    normal_window: int = field(default=3, metadata=_range(1, 1000))
+    min_contour_points: int = field(default=16, metadata=_range(0, 10**7))
+    include_holes: bool = True
     workers: int = field(default=2, metadata=_range(1, 64))
 
-    def evidence_config(self):
-        """The :class:`~torchtrack.evidence.EvidenceConfig` these settings describe."""
-        from torchtrack.evidence import EvidenceConfig
-
-        return EvidenceConfig(
-            min_area_px=self.min_area_px, use_canny=self.use_canny, canny_low=self.canny_low,
-            canny_high=self.canny_high, unsupported_weight=self.unsupported_weight,
-            refine_radius=self.refine_radius_px, smoothness_px=self.smoothness_px,
-            ctrl_spacing_px=self.ctrl_spacing_px, sample_spacing_px=self.contour_spacing_px,
-        )
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _check_value(f, getattr(self, f.name), f"[evidence] {f.name}", None)
+        if self.canny_low > self.canny_high:
+            raise ConfigError(
+                None, f"[evidence] canny_low ({self.canny_low}) must not exceed canny_high ({self.canny_high})"
+            )
 
 
 @dataclass(frozen=True)
@@ -141,7 +193,6 @@ class MatchingSettings:
     Attributes:
         eps_scale: multiplies each part's normal-variation epsilon_i in the test n . k_z >= epsilon_i.
         max_distance_px: a contour point farther than this from every candidate node applies no force.
-        occlusion_tol_m: depth tolerance of the node visibility test, metres.
         rim_correction: subtract the sagitta of a matched node's offset from the exact rim (from the
             local surface radius and n . k_z) from its residual.
         inner_contours: also measure internal occluding contours (a part's rim in front of another part,
@@ -152,21 +203,15 @@ class MatchingSettings:
             per pixel.
         inner_weight: weight of an internal-contour measurement relative to an outline one (its variance
             is meas_std_px^2 / inner_weight).
-        exact_self_occlusion: decide the rim nodes that the coarse depth buffer hides behind their own
-            part by casting the camera's ray against the part's triangles (the buffer hides the rims of
-            a limb inclined towards the camera). Off by default: it costs about 10 % of a frame; on
-            mocap it lowered the left fingertip's mean error by a third.
     """
 
     eps_scale: float = field(default=1.0, metadata=_range(0.0, 2.0))
     max_distance_px: float = field(default=20.0, metadata=_range(0.0, 1e4, lo_open=True))
-    occlusion_tol_m: float = field(default=0.03, metadata=_range(0.0, 10.0))
     rim_correction: bool = True
     inner_contours: bool = True
     inner_search_px: float = field(default=3.0, metadata=_range(0.0, 50.0, lo_open=True))
     inner_min_step: float = field(default=0.03, metadata=_range(0.0, 1.0))
     inner_weight: float = field(default=0.5, metadata=_range(0.0, 1.0, lo_open=True))
-    exact_self_occlusion: bool = False
 
 
 @dataclass(frozen=True)
@@ -313,6 +358,7 @@ class TrackerConfig:
     """All tracker settings."""
 
     filter: FilterSettings = field(default_factory=FilterSettings)
+    appearance: AppearanceSettings = field(default_factory=AppearanceSettings)
     evidence: EvidenceSettings = field(default_factory=EvidenceSettings)
     matching: MatchingSettings = field(default_factory=MatchingSettings)
     selection: SelectionSettings = field(default_factory=SelectionSettings)
@@ -323,7 +369,7 @@ class TrackerConfig:
 
     def replace(self, **groups: dict[str, Any]) -> TrackerConfig:
         """A copy with some keys changed: ``cfg.replace(filter={"iterations": 5})``."""
-        return config_from_dict(_merge(config_to_dict(self), groups), source=None)
+        return config_from_dict(_merge(config_to_dict(self), _move_keys(groups, None)), source=None)
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -367,12 +413,51 @@ def _check_value(f: dataclasses.Field, value: Any, where: str, source) -> Any:
 #: Keys of earlier versions, still accepted (and ignored) so that their configs and results load.
 RETIRED_KEYS = {("selection", "raster_scale"): "replaced by raster_grid"}
 
+#: Keys of earlier versions that live in another table now, ``(table, key) -> (table, key)``: they still
+#: load from the old table, with a deprecation warning.
+MOVED_KEYS = {
+    ("evidence", "roi_margin_px"): ("appearance", "roi_margin_px"),
+    ("matching", "occlusion_tol_m"): ("appearance", "occlusion_tol_m"),
+    ("matching", "exact_self_occlusion"): ("appearance", "exact_self_occlusion"),
+}
+
+
+def _move_keys(data: dict[str, Any], source: str | Path | None, *, warn: bool = True) -> dict[str, Any]:
+    """``data`` with the keys of :data:`MOVED_KEYS` moved to their new tables (a copy where any moved).
+
+    Raises:
+        ConfigError: a key is given in both its old and its new table, with different values.
+    """
+    out = data
+    for (old_group, key), (new_group, new_key) in MOVED_KEYS.items():
+        old_table = data.get(old_group)
+        if not isinstance(old_table, dict) or key not in old_table:
+            continue
+        if out is data:
+            out = {g: dict(t) if isinstance(t, dict) else t for g, t in data.items()}
+        new_table = out.setdefault(new_group, {})
+        if not isinstance(new_table, dict):
+            raise ConfigError(source, f"[{new_group}] must be a table")
+        value = out[old_group].pop(key)
+        if new_key in new_table and new_table[new_key] != value:
+            raise ConfigError(
+                source, f"[{old_group}] {key} and [{new_group}] {new_key} differ: give only [{new_group}] {new_key}"
+            )
+        new_table[new_key] = value
+        if warn:
+            where = f"{source}: " if source is not None else ""
+            warnings.warn(f"{where}[{old_group}] {key} is deprecated: write [{new_group}] {new_key}",
+                          FutureWarning, stacklevel=3)
+    return out
+
 
 def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> TrackerConfig:
     """Build a validated :class:`TrackerConfig` from nested dicts (the TOML tables).
 
-    The keys of :data:`RETIRED_KEYS` are accepted and ignored.
+    The keys of :data:`RETIRED_KEYS` are accepted and ignored; those of :data:`MOVED_KEYS` are read
+    from their old tables too, with a :class:`FutureWarning`.
     """
+    data = _move_keys(data, source)
     groups = {f.name: f for f in fields(TrackerConfig)}
     kwargs = {}
     for group, values in data.items():
@@ -391,12 +476,11 @@ def config_from_dict(data: dict[str, Any], source: str | Path | None = None) -> 
             if key not in known:
                 raise ConfigError(source, f"unknown key '{key}' in [{group}] (known: {', '.join(known)})")
             checked[key] = _check_value(known[key], value, f"[{group}] {key}", source)
-        kwargs[group] = cls(**checked)
-    cfg = TrackerConfig(**kwargs)
-    ev = cfg.evidence
-    if ev.canny_low > ev.canny_high:
-        raise ConfigError(source, f"[evidence] canny_low ({ev.canny_low}) must not exceed canny_high ({ev.canny_high})")
-    return cfg
+        try:
+            kwargs[group] = cls(**checked)
+        except ConfigError as exc:  # a check across keys, in the settings' own constructor
+            raise ConfigError(source, exc.problem) from None
+    return TrackerConfig(**kwargs)
 
 
 def load_config(path: str | Path | None) -> TrackerConfig:
@@ -417,12 +501,26 @@ def result_settings(config: dict[str, Any]) -> dict[str, Any]:
     """A config as nested dicts (:func:`config_to_dict`, or as ``run.json`` records it) without the
     settings that cannot change a run's results: the ``[output]`` table (progress bar, TensorBoard
     logs) and ``[evidence] workers`` (threads). Two runs with equal result settings are
-    interchangeable, which is what resuming a batch or a sweep checks."""
+    interchangeable, which is what resuming a batch or a sweep checks.
+
+    A config recorded by an earlier version reads as it would load: its :data:`MOVED_KEYS` in their
+    new tables, and a key it lacks (a setting added since, whose default is what ran before) at its
+    default."""
+    try:
+        config = _move_keys(config, None, warn=False)
+    except ConfigError:  # both places given and different: compare as recorded
+        pass
+    defaults = config_to_dict(TrackerConfig())
     out: dict[str, Any] = {}
     for group, table in config.items():
         if group == "output":
             continue
+        if isinstance(table, dict):
+            table = {**defaults.get(group, {}), **table}
         if group == "evidence" and isinstance(table, dict):
             table = {k: v for k, v in table.items() if k != "workers"}
         out[group] = table
+    for group, table in defaults.items():
+        if group not in out and group != "output":
+            out[group] = table
     return out

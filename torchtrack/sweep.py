@@ -41,7 +41,7 @@ own per-frame TensorBoard logs are written only with ``--run-logs``, progress ba
 
 A batched setting's estimates are those of its separate run up to the region of interest:
 the evidence of a session is extracted in the union of its elements' regions, slightly larger
-than each one's own (with regions covering the whole frame, ``evidence.roi_margin_px`` large,
+than each one's own (with regions covering the whole frame, ``appearance.roi_margin_px`` large,
 they agree to round-off in float64). Settings that lose track of a limb are sensitive to such
 small differences, and to float32 rounding, which differs between batch sizes. With
 ``--separate-evidence`` every setting's evidence is extracted in its own region: the

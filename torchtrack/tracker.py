@@ -260,7 +260,7 @@ class Tracker:
         # the evidence is extracted once per (source, evidence settings): its batch elements share it
         groups: dict[tuple, list[int]] = {}
         for b, cfg in enumerate(self.configs):
-            key = (self.sources[b], cfg.evidence.evidence_config(), None if share_evidence else b)
+            key = (self.sources[b], cfg.evidence, None if share_evidence else b)
             groups.setdefault(key, []).append(b)
         self.evidence_groups: list[tuple[int, object, list[int]]] = [(s, e, bs) for (s, e, _), bs in groups.items()]
         self.last_matches: Matches | None = None
@@ -285,11 +285,11 @@ class Tracker:
 
     def synthesize_appearance(self, q: torch.Tensor, reuse: Appearance | None = None) -> Appearance:
         """SynthesizeAppearance: project the nodes, find occluding contours and occlusions."""
-        m = self.config.matching
+        a = self.config.appearance
         return synthesize_appearance(
             self.model, self.cameras, q, self.root, occluders=self.occluders,
-            occlusion_tol=m.occlusion_tol_m, roi_margin_px=self.config.evidence.roi_margin_px,
-            exact_self_occlusion=m.exact_self_occlusion, reuse=reuse,
+            occlusion_tol=a.occlusion_tol_m, roi_margin_px=a.roi_margin_px,
+            exact_self_occlusion=a.exact_self_occlusion, reuse=reuse,
         )
 
     def select_cameras(self, appearance: Appearance, q: torch.Tensor):

@@ -15,10 +15,11 @@ the silhouette, so that a body's outward surface normal ``n`` at its occluding c
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 
 import torch
 
+from torchtrack.config import EvidenceSettings
 from torchtrack.errors import ConfigError
 from torchtrack.evidence.contour import (
     canny_on_outline,
@@ -45,7 +46,7 @@ from torchtrack.evidence.silhouette import (
 )
 
 __all__ = [
-    "EvidenceConfig",
+    "EvidenceSettings",
     "CameraEvidence",
     "extract_evidence",
     "extract_evidence_multi",
@@ -65,83 +66,6 @@ __all__ = [
     "contour_normals_2d",
     "outward_normals_2d",
 ]
-
-
-@dataclass(frozen=True)
-class EvidenceConfig:
-    """Settings of the per-camera evidence step.
-
-    Attributes:
-        roi_pad: pixels added around the given ROI (the predicted silhouette's box).
-        clean: morphological clean-up and small-component removal of the silhouette.
-        min_area_fraction: components below this fraction of the largest are dropped.
-        min_area_px: components below this many pixels are dropped.
-        trim_half_contrast: make the mask the half-coverage region (see :func:`subtract_background`).
-        canny_low: Canny hysteresis low threshold (kornia's unnormalised Sobel magnitude).
-        canny_high: Canny hysteresis high threshold.
-        canny_sigma: Canny Gaussian blur sigma (pixels).
-        canny_tolerance_px: Canny edges further than this from the outline are discarded.
-        canny_mkldnn: let Canny's convolutions use oneDNN (slower on one core for ROI-sized inputs).
-        canny_method: ``"band"`` (Canny evaluated on the outline band only) or ``"kornia"``.
-        use_canny: compute Canny support at all (without it every refined point has weight 1).
-        refine_radius: half-length of the sub-pixel search profile (pixels).
-        refine_step: profile sampling step (pixels).
-        min_contrast: minimum foreground/background contrast for a refined point; ``None`` uses
-            the background model's threshold.
-        unsupported_weight: weight of points without Canny support.
-        normal_window: half-width (in contour points) of the polyline tangent estimate.
-        min_contour_points: contours with fewer boundary cracks are ignored.
-        include_holes: also return hole contours (their outward normal points into the hole).
-        smoothness_px: curve smoothing length (pixels), see :func:`fit_closed_curve`.
-        ctrl_spacing_px: curve control-point spacing (pixels).
-        sample_spacing_px: spacing of the returned contour points along each curve (pixels).
-    """
-
-    roi_pad: int = 12
-    clean: bool = True
-    min_area_fraction: float = 0.02
-    min_area_px: int = 20
-    trim_half_contrast: bool = True
-    canny_low: float = 0.1
-    canny_high: float = 0.2
-    canny_sigma: float = 1.0
-    canny_tolerance_px: int = 2
-    canny_mkldnn: bool = False
-    canny_method: str = "band"
-    use_canny: bool = True
-    refine_radius: float = 3.0
-    refine_step: float = 0.25
-    min_contrast: float | None = None
-    unsupported_weight: float = 0.3
-    normal_window: int = 3
-    min_contour_points: int = 16
-    include_holes: bool = True
-    smoothness_px: float = 2.0
-    ctrl_spacing_px: float = 3.0
-    sample_spacing_px: float = 2.0
-
-    def __post_init__(self) -> None:
-        positive = ("refine_radius", "refine_step", "ctrl_spacing_px", "sample_spacing_px", "canny_sigma")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ConfigError(None, f"evidence.{name} must be > 0, got {getattr(self, name)}")
-        if self.roi_pad < 0 or self.smoothness_px < 0 or not 0 <= self.unsupported_weight <= 1:
-            raise ConfigError(None, "evidence: roi_pad, smoothness_px >= 0 and unsupported_weight in [0, 1]")
-        if self.canny_method not in ("band", "kornia"):
-            raise ConfigError(None, f"evidence.canny_method: 'band' or 'kornia', not {self.canny_method!r}")
-        if not 0 < self.canny_low <= self.canny_high:
-            raise ConfigError(
-                None, f"evidence: need 0 < canny_low <= canny_high, got {self.canny_low}, {self.canny_high}"
-            )
-
-    @classmethod
-    def from_dict(cls, d: dict) -> EvidenceConfig:
-        """Build from a mapping (e.g. a TOML table); an unknown key is a :class:`ConfigError` naming it."""
-        known = {f.name for f in fields(cls)}
-        for k in d:
-            if k not in known:
-                raise ConfigError(None, f"unknown evidence setting {k!r}")
-        return replace(cls(), **d)
 
 
 @dataclass(frozen=True)
@@ -201,7 +125,7 @@ def extract_evidence(
     background_model: BackgroundModel,
     K: torch.Tensor,
     roi: tuple[int, int, int, int] | None = None,
-    config: EvidenceConfig | None = None,
+    config: EvidenceSettings | None = None,
     *,
     undistort: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> CameraEvidence:
@@ -212,18 +136,18 @@ def extract_evidence(
         background_model: the camera's background.
         K: ``(3, 3)`` intrinsics (of the undistorted image when ``undistort`` is given).
         roi: region around the predicted silhouette ``(x0, y0, x1, y1)``; padded by
-            ``config.roi_pad``; ``None`` processes the full frame.
-        config: settings (defaults if ``None``).
+            ``config.roi_pad_px``; ``None`` processes the full frame.
+        config: the :class:`~torchtrack.config.EvidenceSettings` (defaults if ``None``).
         undistort: optional callable mapping ``(N, 2)`` image pixels to undistorted pixels of ``K``;
             ``z`` stays in image pixels, ``k_z`` uses the undistorted rays.
 
     Returns:
         the :class:`CameraEvidence`; with no silhouette its point tensors have ``S = 0``.
     """
-    cfg = config or EvidenceConfig()
+    cfg = config or EvidenceSettings()
     x = frame.unsqueeze(0) if frame.dim() == 2 else frame
     h, w = x.shape[-2:]
-    region = clip_roi(None, w, h) if roi is None else pad_roi(clip_roi(roi, w, h), cfg.roi_pad, w, h)
+    region = clip_roi(None, w, h) if roi is None else pad_roi(clip_roi(roi, w, h), cfg.roi_pad_px, w, h)
     diff, mask = subtract_background(
         x,
         background_model,
@@ -267,12 +191,12 @@ def extract_evidence(
             region,
             low_threshold=cfg.canny_low,
             high_threshold=cfg.canny_high,
-            sigma=cfg.canny_sigma,
+            sigma=cfg.canny_sigma_px,
             tolerance_px=cfg.canny_tolerance_px,
             mkldnn=cfg.canny_mkldnn,
             method=cfg.canny_method,
         )[y0:y1, x0:x1]
-    threshold = background_model.threshold if cfg.min_contrast is None else cfg.min_contrast
+    threshold = background_model.threshold if cfg.min_contrast == 0 else cfg.min_contrast
     K = K.to(dtype)
     # every point is refined on its own profile: all contours go through one call
     polys = torch.cat([poly for poly, _ in contours])
@@ -283,8 +207,8 @@ def extract_evidence(
         signed,
         threshold,
         background=bg_crop,
-        radius=cfg.refine_radius,
-        step=cfg.refine_step,
+        radius=cfg.refine_radius_px,
+        step=cfg.refine_step_px,
         edges=edges,
         support_px=cfg.canny_tolerance_px,
         unsupported_weight=cfg.unsupported_weight,
@@ -301,7 +225,7 @@ def extract_evidence(
         if float(wts.sum()) <= 0:
             continue
         curve = fit_closed_curve(refined, wts, cfg.smoothness_px, ctrl_spacing_px=cfg.ctrl_spacing_px)
-        s_q = curve.arc_length_params(cfg.sample_spacing_px)
+        s_q = curve.arc_length_params(cfg.contour_spacing_px)
         z, t, _ = curve.evaluate(s_q)
         s_data, _ = chord_length_params(refined)
         out_w.append(_periodic_interp(s_data, wts, s_q))
@@ -336,7 +260,7 @@ def extract_evidence_multi(
     background_models: Sequence[BackgroundModel],
     Ks: torch.Tensor | Sequence[torch.Tensor],
     rois: Sequence[tuple[int, int, int, int] | None] | None = None,
-    config: EvidenceConfig | None = None,
+    config: EvidenceSettings | None = None,
     *,
     undistort: Sequence[Callable[[torch.Tensor], torch.Tensor] | None] | None = None,
 ) -> list[CameraEvidence]:
