@@ -67,7 +67,7 @@ def test_camera_that_sees_nothing_of_a_part_is_not_selected(scene, method):
     if method == "active":  # the tracker's path: the part-box raster, then the observability of the predicted motion
         q1 = q + 0.02
         app1 = synthesize_appearance(model, cams, q1)
-        mask3, _, oi3 = selector(app1, q1, app)
+        mask3, _, oi3 = selector(app1, q1, app, mask)  # the last frame: its appearance and its choice
         assert oi3.shape == (1, 2, 2) and float(oi3[0, 1, ball]) > 0
         assert not bool(mask3[0, 0, ball]) and bool(mask3[0, 1, ball])
 

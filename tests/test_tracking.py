@@ -204,12 +204,13 @@ def test_measurement_rows_are_grouped_by_camera_and_part(small):
     images = _frame_source([sess], cams)(1)
     app = tr.synthesize_appearance(q)
     mask, _, _ = tr.select_cameras(app, q)
-    obs, _ = tr.observe(images, app)
-    measure = tr.match_and_measure(obs, mask, app, q, images)
+    evidence = tr.observe(images, app)
+    measure = tr.match_and_measure(evidence, mask, app, q)
     u = torch.cat([torch.zeros_like(q), q + 0.01], 1)  # away from the prediction: internal contours too
-    residual, G, r_var, valid, group = measure(u)
+    m = measure(u)
+    residual, G, r_var, valid, group = m.rows
     C, P = len(cams), len(model.part_names)
-    outline, inner = tr.last_matches, tr.last_inner_matches
+    outline, inner = m.matches, m.inner
     assert inner is not None and bool(inner.valid.any())
     # rows: the outline's C x S_out, then the internal contours' C x S_in, camera-major
     s_out, s_in = outline.node.shape[-1], inner.node.shape[-1]

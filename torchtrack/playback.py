@@ -335,7 +335,8 @@ class OverlayRenderer:
         with torch.no_grad():
             app = tr.synthesize_appearance(q)
             images = [[self._image(c, frame) for c in self.camera_names]]
-            obs, notes = tr.observe(images, app)
+            evidence = tr.observe(images, app)
+            obs, notes = evidence.obs, evidence.notes
             mask = torch.as_tensor(sel)[None]
             matches = match_points(
                 obs, app, model.node_part, model.part_epsilon, camera_mask=mask,

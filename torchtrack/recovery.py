@@ -310,7 +310,9 @@ def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torc
     best row at weight 0 (and is merged back into it on the next frame).
 
     Returns:
-        the new state, the log weights (B,) and the best row of every group (S,).
+        the new state, the log weights (B,), the best row of every group (S,), and (B,) the row each row
+        continues: itself, or for a renewed row the best row of its group, whose memory it takes
+        (:meth:`~torchtrack.tracker.TrackState.take_rows`).
     """
     from torchtrack.hypotheses import best_rows, merge_and_prune, normalise, reweight
     from torchtrack.search import limb_dofs, part_tree
@@ -328,6 +330,7 @@ def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torc
                                   prune_weight=H.prune_weight)
     best = best_rows(log_w, group)
     u, P = state.u.clone(), state.P.clone()
+    continues = torch.arange(B)
     parent, _ = part_tree(tracker.model)
     gen = torch.Generator().manual_seed(S.seed + k)
     for g in range(len(best)):
@@ -336,7 +339,7 @@ def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torc
         dofs = sorted({j for p in weak for j in limb_dofs(tracker.model, p)[1]})
         for r in torch.nonzero((group == g) & ~keep).flatten().tolist():
             u[r], P[r] = state.u[b], state.P[b]
-            tracker._copy_row_memory(r, b)
+            continues[r] = b
             if not dofs:
                 continue  # a shadow of the best row, weight 0
             idx = torch.tensor(dofs, dtype=torch.long)
@@ -346,4 +349,4 @@ def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torc
             u[r, D:] = tracker.model.clamp(q)
             P[r, D + idx, D + idx] = P[r, D + idx, D + idx] + H.spawn_std**2
             log_w[r] = math.log(max(H.prune_weight, 1e-300))
-    return EKFState(u, P), normalise(log_w, group), best
+    return EKFState(u, P), normalise(log_w, group), best, continues

@@ -145,13 +145,15 @@ def select_cameras(
 
 
 class CameraSelector:
-    """SelectCameras for one model and rig, with what it keeps between frames.
+    """SelectCameras for one model and rig.
 
     Every method takes the visibility index from the part-box raster
     (:func:`~torchtrack.raster.part_box.model_part_box_visibility`: ``grid x grid`` samples over each
     part's projected box, on meshes decimated to ``max_faces_per_part``, built once). ``"active"``
     adds the observability index of the motion from the last updated state's appearance to the
-    predicted one, on part outlines thinned to ``bins`` angular sectors.
+    predicted one, on part outlines thinned to ``bins`` angular sectors, and the hysteresis of the
+    last frame's choice. What a frame hands on to the next (that appearance and that choice) the
+    caller passes in: the selector keeps nothing between calls.
 
     Args:
         model: the :class:`~torchtrack.model.BodyModel`.
@@ -178,7 +180,6 @@ class CameraSelector:
         self.grid = int(settings.raster_grid if grid is None else grid)
         self.max_faces_per_part, self.bins = max_faces_per_part, bins
         self._meshes = None
-        self._previous: torch.Tensor | None = None  # the last frame's choice (visibility hysteresis)
 
     @property
     def meshes(self):
@@ -196,13 +197,15 @@ class CameraSelector:
         r = model_part_box_visibility(self.model, self.cameras, q, self.root, meshes=self.meshes, grid=self.grid)
         return r.index.to(q.dtype)
 
-    def __call__(self, predicted, q: torch.Tensor, current=None):
+    def __call__(self, predicted, q: torch.Tensor, current=None, previous: torch.Tensor | None = None):
         """The cameras each part takes forces from, with the indices behind the choice.
 
         Args:
             predicted: the :class:`~torchtrack.appearance.Appearance` of the predicted state ``q``.
             q: (B, D) predicted joint values.
             current: the appearance at the last updated state (None on the first frame).
+            previous: (B, C, P) the cameras selected at the last frame (None on the first frame): the
+                visibility hysteresis of ``"active"``.
 
         Returns:
             mask (B, C, P), visibility (B, C, P) and observability (B, C, P) or None.
@@ -215,6 +218,4 @@ class CameraSelector:
         if current is not None and current.uv.shape[0] == q.shape[0]:
             with torch.no_grad():
                 oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1], bins=self.bins)
-        mask = select_cameras(vi, sel, observability=oi, previous=self._previous)
-        self._previous = mask
-        return mask, vi, oi
+        return select_cameras(vi, sel, observability=oi, previous=previous), vi, oi
