@@ -1,4 +1,5 @@
-"""MatchAndMeasure: occluding-contour points to model nodes, and the forces they apply.
+"""Matching for MatchAndMeasure (:mod:`torchtrack.measure`): occluding-contour points to model nodes,
+and the forces they apply.
 
 For every contour point z of a camera, with its contour-plane normal k_z, the candidate
 nodes S_i of part i are the visible occluding-contour nodes whose normal satisfies

@@ -232,9 +232,6 @@ class Tracker:
                               [backgrounds_of_the_session], sources=[0, 0])
     """
 
-    #: pixels on either side of an internal contour point that must lie inside the observed silhouette
-    INNER_SIDE_PX = 2.5
-
     def __init__(
         self,
         model,
@@ -409,17 +406,12 @@ class Tracker:
                 their session (:mod:`torchtrack.hypotheses`): they are weighed, merged, pruned and
                 renewed after every update, and each report names the best row of every group.
         """
-        state, track = EKFState(u_start, P_start), TrackState()
+        state, track, memory = EKFState(u_start, P_start), TrackState(), LossMemory()
         group = None if hypotheses is None else torch.as_tensor(hypotheses, dtype=torch.long).cpu()
-        log_w = None
-        if group is not None:
-            from torchtrack.hypotheses import normalise
-
-            log_w = normalise(torch.zeros(len(group), dtype=torch.float64), group)
+        log_w = None if group is None else _uniform_log_weights(group)
         best = torch.arange(u_start.shape[0]) if group is None else None
         if settle is not None and not bool(torch.as_tensor(settle).any()):
             settle = None
-        memory = LossMemory()
         for k in range(start, end):
             clock = _Clock()
             with clock("predict"):
@@ -438,30 +430,46 @@ class Tracker:
                 with clock("settle"):
                     step = self.settle(step, P_start, settle, camera_mask, images)
                 settle = None
-            state, status, notes, track = step.state, step.status, step.notes, TrackState(step.appearance, camera_mask)
-            events: list[list[dict]] = [[] for _ in status]
-            views = FrameViews(self, images)
+            state, track, views = step.state, TrackState(step.appearance, camera_mask), FrameViews(self, images)
+            events: list[list[dict]] = [[] for _ in step.status]
             if self.config.search.reacquire and step.update is not None:
                 with clock("reacquire"):
-                    if "lost" in status:
-                        state, events = reacquire(self, state, P_start, status, step.support, views, notes, k, memory,
-                                                  rows=best)
-                    state, more = explain(self, state, P_start, status, views, notes, k, memory, rows=best)
-                    events = [a + m for a, m in zip(events, more)]
+                    state, events = self.recover(step, P_start, views, k, memory, rows=best)
             if group is not None:
                 with clock("hypotheses"):
                     state, log_w, best, continues = manage_hypotheses(self, state, log_w, group, P_start,
                                                                       step.support, views, k)
                     track = track.take_rows(continues)
-            D, m = self.model.n_dof, step.measurement
-            yield FrameReport(
-                frame=k, q=state.q.clone(), q_std=state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt(),
-                status=status, notes=notes, camera_mask=camera_mask, part_visibility=visibility,
-                observability=observability, matches=None if m is None else m.matches, update=step.update,
-                node_part=self.model.node_part, timings=clock.seconds, mean_nis=step.mean_nis,
-                inner_matches=None if m is None else m.inner, events=events, best=best,
-                log_weights=None if log_w is None else log_w.clone(),
-            )
+            yield self._report(k, state, step, (camera_mask, visibility, observability), events, best, log_w,
+                               clock.seconds)
+
+    def recover(self, step: FrameUpdate, P_start: torch.Tensor, views: FrameViews, k: int, memory: LossMemory,
+                rows=None) -> tuple[EKFState, list[list[dict]]]:
+        """The lost parts of every lost element searched again (:func:`~torchtrack.recovery.reacquire`),
+        then the limbs of the elements whose model leaves silhouette unexplained
+        (:func:`~torchtrack.recovery.explain`), among the elements ``rows`` (default all).
+
+        ``step.status`` and ``step.notes`` are brought up to date. Returns the new state and, per
+        element, the events of the frame.
+        """
+        state, events = step.state, [[] for _ in step.status]
+        if "lost" in step.status:
+            state, events = reacquire(self, state, P_start, step.status, step.support, views, step.notes, k, memory,
+                                      rows=rows)
+        state, more = explain(self, state, P_start, step.status, views, step.notes, k, memory, rows=rows)
+        return state, [a + m for a, m in zip(events, more)]
+
+    def _report(self, k: int, state: EKFState, step: FrameUpdate, selection, events, best, log_w, timings):
+        """The :class:`FrameReport` of frame ``k`` from what its procedures returned."""
+        (camera_mask, visibility, observability), D, m = selection, self.model.n_dof, step.measurement
+        return FrameReport(
+            frame=k, q=state.q.clone(), q_std=state.P.diagonal(dim1=-2, dim2=-1)[:, D:].clamp_min(0).sqrt(),
+            status=step.status, notes=step.notes, camera_mask=camera_mask, part_visibility=visibility,
+            observability=observability, matches=None if m is None else m.matches, update=step.update,
+            node_part=self.model.node_part, timings=timings, mean_nis=step.mean_nis,
+            inner_matches=None if m is None else m.inner, events=events, best=best,
+            log_weights=None if log_w is None else log_w.clone(),
+        )
 
     def settle(self, first: FrameUpdate, P_start: torch.Tensor, rows: torch.Tensor, camera_mask, images) -> FrameUpdate:
         """Repeat the start frame's update for the elements ``rows`` (B,) bool, each time from the last
@@ -548,6 +556,13 @@ class Tracker:
                         status[b] = "lost"
                         notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
         return FrameUpdate(state, update, status, notes, mean_nis, support, current, measurement)
+
+
+def _uniform_log_weights(group: torch.Tensor) -> torch.Tensor:
+    """(B,) equal normalised log weights of the hypotheses of every group ``group`` (B,)."""
+    from torchtrack.hypotheses import normalise
+
+    return normalise(torch.zeros(len(group), dtype=torch.float64), group)
 
 
 class _Clock:
