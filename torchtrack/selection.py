@@ -93,23 +93,20 @@ def select_cameras(
     settings,
     *,
     observability: torch.Tensor | None = None,
-    min_observability: float = 0.0,
-    keep_observant: int = 3,
     previous: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The cameras selected by every part.
 
     Args:
         visibility: (B, C, P) visibility indices of the predicted state.
-        settings: :class:`~torchtrack.config.SelectionSettings`.
+        settings: :class:`~torchtrack.config.SelectionSettings`: the method, ``min_visibility``,
+            ``max_cameras``, ``release_visibility``, and for ``"active"`` ``min_observability`` (a visible
+            camera whose observability is below this fraction of the part's most observant visible
+            camera, a degenerate view of the predicted motion, is dropped; 0 keeps them all) and
+            ``keep_observant`` (this many of a part's most observant visible cameras are never dropped
+            as degenerate).
         observability: (B, C, P) observability indices; ``"active"`` orders the visible cameras by it
             (without it, by visibility) and keeps the best ``max_cameras``.
-        min_observability: ``"active"`` also drops a visible camera whose observability is below this
-            fraction of the part's most observant visible camera (a degenerate view of the predicted
-            motion). 0 keeps them all.
-        keep_observant: this many of a part's most observant visible cameras are never dropped as
-            degenerate (the paper's three orthogonal views; with fewer, depth along a view is weakly
-            constrained, and the ablation shows dropping one of three cameras costs accuracy).
         previous: (B, C, P) the cameras selected at the previous frame: ``"active"`` keeps them visible
             while their visibility index stays at least ``release_visibility`` (hysteresis: a part
             sliding behind another keeps a view that still constrains it).
@@ -132,11 +129,11 @@ def select_cameras(
     if settings.method == "active" and previous is not None and previous.shape == vi.shape:
         visible = visible | (previous & (vi >= min(settings.release_visibility, settings.min_visibility)))
     active = settings.method == "active" and observability is not None
-    if active and min_observability > 0:
+    if active and settings.min_observability > 0:
         oi = torch.where(visible, observability.to(vi.dtype), torch.full_like(vi, -1.0))
         best = oi.amax(1, keepdim=True)
         rank = torch.argsort(torch.argsort(-oi, dim=1, stable=True), dim=1)
-        visible = visible & ((oi >= min_observability * best) | (rank < keep_observant))
+        visible = visible & ((oi >= settings.min_observability * best) | (rank < settings.keep_observant))
     C = vi.shape[1]
     m = min(settings.max_cameras, C)
     if m < C:
@@ -148,13 +145,15 @@ def select_cameras(
 
 
 class CameraSelector:
-    """SelectCameras for one model and rig, with what it keeps between frames.
+    """SelectCameras for one model and rig.
 
     Every method takes the visibility index from the part-box raster
     (:func:`~torchtrack.raster.part_box.model_part_box_visibility`: ``grid x grid`` samples over each
     part's projected box, on meshes decimated to ``max_faces_per_part``, built once). ``"active"``
     adds the observability index of the motion from the last updated state's appearance to the
-    predicted one, on part outlines thinned to ``bins`` angular sectors.
+    predicted one, on part outlines thinned to ``bins`` angular sectors, and the hysteresis of the
+    last frame's choice. What a frame hands on to the next (that appearance and that choice) the
+    caller passes in: the selector keeps nothing between calls.
 
     Args:
         model: the :class:`~torchtrack.model.BodyModel`.
@@ -164,9 +163,6 @@ class CameraSelector:
         grid: samples per side of each part's box (default: the settings' ``raster_grid``).
         max_faces_per_part: mesh decimation of the visibility raster.
         bins: angular sectors of the outlines of the observability index.
-        min_observability: see :func:`select_cameras` (default: the settings' ``min_observability``).
-        keep_observant: see :func:`select_cameras` (default: the settings' ``keep_observant``; with
-            that many cameras or fewer nothing is dropped as degenerate).
     """
 
     def __init__(
@@ -179,19 +175,11 @@ class CameraSelector:
         grid: int | None = None,
         max_faces_per_part: int = 1000,
         bins: int = 64,
-        min_observability: float | None = None,
-        keep_observant: int | None = None,
     ) -> None:
         self.model, self.cameras, self.settings, self.root = model, cameras, settings, root
         self.grid = int(settings.raster_grid if grid is None else grid)
-        if min_observability is None:
-            min_observability = settings.min_observability
-        if keep_observant is None:
-            keep_observant = settings.keep_observant
-        self.min_observability, self.keep_observant = float(min_observability), int(keep_observant)
         self.max_faces_per_part, self.bins = max_faces_per_part, bins
         self._meshes = None
-        self._previous: torch.Tensor | None = None  # the last frame's choice (visibility hysteresis)
 
     @property
     def meshes(self):
@@ -209,13 +197,15 @@ class CameraSelector:
         r = model_part_box_visibility(self.model, self.cameras, q, self.root, meshes=self.meshes, grid=self.grid)
         return r.index.to(q.dtype)
 
-    def __call__(self, predicted, q: torch.Tensor, current=None):
+    def __call__(self, predicted, q: torch.Tensor, current=None, previous: torch.Tensor | None = None):
         """The cameras each part takes forces from, with the indices behind the choice.
 
         Args:
             predicted: the :class:`~torchtrack.appearance.Appearance` of the predicted state ``q``.
             q: (B, D) predicted joint values.
             current: the appearance at the last updated state (None on the first frame).
+            previous: (B, C, P) the cameras selected at the last frame (None on the first frame): the
+                visibility hysteresis of ``"active"``.
 
         Returns:
             mask (B, C, P), visibility (B, C, P) and observability (B, C, P) or None.
@@ -228,7 +218,4 @@ class CameraSelector:
         if current is not None and current.uv.shape[0] == q.shape[0]:
             with torch.no_grad():
                 oi = motion_observability(current, predicted, self.model.node_part, vi.shape[-1], bins=self.bins)
-        mask = select_cameras(vi, sel, observability=oi, min_observability=self.min_observability,
-                              keep_observant=self.keep_observant, previous=self._previous)  # fmt: skip
-        self._previous = mask
-        return mask, vi, oi
+        return select_cameras(vi, sel, observability=oi, previous=previous), vi, oi
