@@ -63,16 +63,13 @@ class FrameViews:
     def hull(self, source: int):
         """The :class:`~torchtrack.search.HullScorer` of ``source``'s frame, or None (fewer than three
         views, or a hull too small to score)."""
-        from torchtrack.search import HullScorer
+        from torchtrack.search import frame_hull
 
         if source not in self._hull:
-            t, S = self.tracker, self.tracker.config.search
-            hull = None
-            if int(self.scorer(source).has_view.sum()) >= 3:
-                hull = HullScorer(t.model, t.cameras, self._root(source),
-                                  t.frame_silhouettes(self.images, source), seed=S.seed)
-                hull = hull if hull.size >= 8 else None
-            self._hull[source] = hull
+            t = self.tracker
+            self._hull[source] = frame_hull(t.model, t.cameras, self._root(source),
+                                            t.frame_silhouettes(self.images, source), t.config.search,
+                                            int(self.scorer(source).has_view.sum()))
         return self._hull[source]
 
 
@@ -276,16 +273,15 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
         the new state and, per element, the events of this frame (``reacquired`` or ``search failed``,
         with ``reason`` ``"unexplained silhouette"``, the limb, the score and the unexplained fraction).
     """
-    from torchtrack.search import limb_dofs, part_tree
+    from torchtrack.search import limb_dofs, limb_roots
 
     S = tracker.config.search
     events: list[list[dict]] = [[] for _ in status]
     if S.unexplained >= 1.0:
         return state, events
     D = tracker.model.n_dof
-    parent, _ = part_tree(tracker.model)
     names = tracker.model.part_names
-    limbs = [c for r in range(len(parent)) if parent[r] < 0 for c in range(len(parent)) if parent[c] == r]
+    limbs = limb_roots(tracker.model)
     u, P = state.u.clone(), state.P.clone()
     done: dict[tuple, tuple] = {}  # rows of one source at one pose (a hypothesis' shadows) are checked once
     rows = range(len(status)) if rows is None else sorted({int(r) for r in rows})

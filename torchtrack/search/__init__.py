@@ -43,7 +43,7 @@ from torchtrack.search.scorers import Backdrop, HullScorer, SilhouetteScorer
 
 __all__ = [
     "SilhouetteScorer", "HullScorer", "Backdrop", "SearchResult", "search_pose", "reacquire_part", "part_tree",
-    "limb_dofs", "frame_scorers", "find_start", "refine_pose",
+    "limb_dofs", "limb_roots", "frame_hull", "frame_scorers", "find_start", "refine_pose",
 ]
 
 
@@ -330,7 +330,7 @@ def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None
     parent, own = part_tree(model)
     P = len(parent)
     roots = [p for p in range(P) if parent[p] < 0]
-    limbs = [c for r in roots for c in range(P) if parent[c] == r]
+    limbs = limb_roots(model)
     limbs.sort(key=lambda p: -sum(len(scorer.points[x]) for x in _subtree(parent, p)))
     broad = hull if hull is not None else scorer
     evals = 0
@@ -440,15 +440,25 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
                         torch.zeros(0, dtype=torch.float64), evals, part=best_p)
 
 
+def limb_roots(model) -> list[int]:
+    """The first part of every limb: the child parts of the root parts (an arm's upper arm, the head's neck)."""
+    parent, _ = part_tree(model)
+    return [c for r in range(len(parent)) if parent[r] < 0 for c in range(len(parent)) if parent[c] == r]
+
+
+def frame_hull(model, cameras, root, silhouettes, settings, views: int) -> HullScorer | None:
+    """The frame's :class:`HullScorer` where at least three of its ``views`` cameras see a silhouette
+    and the hull is large enough to score (eight voxels), else None."""
+    if views < 3:
+        return None
+    hull = HullScorer(model, cameras, root, silhouettes, seed=settings.seed)
+    return hull if hull.size >= 8 else None
+
+
 def frame_scorers(model, cameras, root, silhouettes, settings):
-    """The scorers of one frame: a :class:`SilhouetteScorer` and, where at least three cameras see a
-    silhouette, a :class:`HullScorer` (else None)."""
+    """The scorers of one frame: a :class:`SilhouetteScorer` and :func:`frame_hull`."""
     scorer = SilhouetteScorer(model, cameras, root, silhouettes, max_cells=settings.max_cells, seed=settings.seed)
-    views = int(scorer.has_view.sum())
-    hull = HullScorer(model, cameras, root, silhouettes, seed=settings.seed) if views >= 3 else None
-    if hull is not None and hull.size < 8:
-        hull = None
-    return scorer, hull
+    return scorer, frame_hull(model, cameras, root, silhouettes, settings, int(scorer.has_view.sum()))
 
 
 def find_start(model, cameras, root, silhouettes, settings, q_given: torch.Tensor | None = None,
