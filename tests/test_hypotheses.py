@@ -75,21 +75,43 @@ def session(tmp_path_factory):
     return synthesize("twoarm", tmp_path_factory.mktemp("hyp") / "s", frames=4, size=(320, 240), progress=False)
 
 
-def test_equal_hypotheses_track_as_one(session, tmp_path):
-    """K rows of equal state (nothing to spawn) give the single row's result: to rounding in float64
-    (a batch of K rows and one of a single row round their linear algebra differently in float32,
-    and a discrete matching decision can amplify that)."""
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_equal_hypotheses_track_as_one(session, tmp_path, dtype):
+    """K rows of equal state give the single row's result bit for bit: rows equal bit for bit are
+    computed once (copies take the result), so neither the batch size nor its rounding enters."""
     given = QUIET.replace(search={"init": "given"})  # no search, so no alternatives to start the rows
     one = tmp_path / "one"
-    track_sessions([session], [one], given, dtype=torch.float64)
+    track_sessions([session], [one], given, dtype=dtype)
     many = tmp_path / "many"
     cfg = given.replace(hypotheses={"count": 3, "spawn_std": 0.0})
-    info = track_sessions([session], [many], cfg, dtype=torch.float64)[0]
-    np.testing.assert_allclose(read_joints_csv(one / "joints.csv").q, read_joints_csv(many / "joints.csv").q,
-                               atol=1e-7, rtol=0)
+    info = track_sessions([session], [many], cfg, dtype=dtype)[0]
+    assert (one / "joints.csv").read_bytes() == (many / "joints.csv").read_bytes()
     run = json.loads((many / "run.json").read_text())
     assert all(len(f["hypotheses"]["weights"]) == 3 for f in run["frames"])
     assert info["frame_counts"] == json.loads((one / "run.json").read_text())["frame_counts"]
+
+
+def test_distinct_rows_finds_the_copies():
+    """Rows equal bit for bit within a group are one row; a different group, covariance or memory
+    keeps a row apart."""
+    from torchtrack.filter import EKFState
+    from torchtrack.hypotheses import distinct_rows
+    from torchtrack.tracker import TrackState
+
+    g = torch.Generator().manual_seed(0)
+    u = torch.randn(2, 4, generator=g, dtype=torch.float64)
+    P = torch.eye(4, dtype=torch.float64).expand(2, 4, 4)
+    state = EKFState(u[[0, 0, 1, 0, 0]], P[[0, 0, 1, 0, 0]].clone())
+    group = torch.tensor([0, 0, 0, 0, 1])
+    rows, copies = distinct_rows(state, TrackState(), None, group)
+    assert rows == [0, 2, 4] and copies.tolist() == [0, 0, 1, 0, 2]
+    state.P[3, 1, 1] += 1e-12  # a covariance apart
+    rows, copies = distinct_rows(state, TrackState(), None, group)
+    assert rows == [0, 2, 3, 4] and copies.tolist() == [0, 0, 1, 2, 3]
+    selected = torch.zeros(5, 2, 3, dtype=torch.bool)
+    selected[1, 0, 0] = True  # a camera choice apart
+    assert distinct_rows(state, TrackState(None, selected), None, group) == (None, None)  # all apart
+    assert distinct_rows(EKFState(u, P.clone()), TrackState(), None, torch.tensor([0, 0])) == (None, None)
 
 
 def test_a_wrong_hypothesis_loses_its_weight(session):

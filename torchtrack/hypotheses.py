@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["reweight", "merge_and_prune", "best_rows", "normalise"]
+__all__ = ["reweight", "merge_and_prune", "best_rows", "normalise", "distinct_rows"]
 
 
 def normalise(log_w: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
@@ -92,3 +92,47 @@ def best_rows(log_w: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
         rows = torch.nonzero(group == g).flatten()
         out[g] = rows[torch.argmax(log_w[rows])]
     return out
+
+
+def distinct_rows(state, track, settle: torch.Tensor | None, group: torch.Tensor):
+    """The rows of a batch of hypotheses that the next frame must compute: those that differ from
+    every earlier row of their group.
+
+    Rows of one group (one session, one config, one image source) whose filter state (``state.u``,
+    ``state.P``), memory (``track.selected`` and the masks of ``track.appearance``) and ``settle``
+    flag are equal bit for bit evolve alike, so each is computed once and its copies take the result:
+    a shadow hypothesis (a copy of the best row at weight 0) or K equal ones cost one row.
+
+    Args:
+        state: the filter's :class:`~torchtrack.filter.EKFState` (B rows).
+        track: the :class:`~torchtrack.tracker.TrackState` the last frame handed on.
+        settle: (B,) bool or None, the rows whose start update is repeated.
+        group: (B,) session of each row.
+
+    Returns:
+        ``(rows, copies)``: the distinct rows in order and, for every row, the position in ``rows`` of
+        the row it equals; ``(None, None)`` when every row is distinct.
+    """
+    u, P = state.u.detach().cpu(), state.P.detach().cpu()
+    # the memory beside the state: the cameras selected, and the masks the appearance kept from its prediction
+    app = track.appearance
+    memory = [m.cpu() for m in (track.selected, None if app is None else app.visible,
+                                 None if app is None else app.contour) if m is not None]
+    B = u.shape[0]
+    first: dict[tuple, list[int]] = {}
+    rows: list[int] = []
+    copies = torch.empty(B, dtype=torch.long)
+    for b in range(B):
+        key = (int(group[b]), u[b].numpy().tobytes(), None if settle is None else bool(settle[b]))
+        for i in first.get(key, []):
+            r = rows[i]
+            if torch.equal(P[r], P[b]) and all(torch.equal(m[r], m[b]) for m in memory):
+                copies[b] = i
+                break
+        else:
+            first.setdefault(key, []).append(len(rows))
+            copies[b] = len(rows)
+            rows.append(b)
+    if len(rows) == B:
+        return None, None
+    return rows, copies

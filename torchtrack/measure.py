@@ -20,6 +20,7 @@ evidence and the internal-contour search run on the CPU, the rows on the model's
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -164,13 +165,20 @@ class ImageEvidence:
         self.camera_names, self.backgrounds, self.K, self.undistort = list(camera_names), backgrounds, K, undistort
         self.groups, self.has_images, self.min_area_px = groups, has_images, min_area_px
         self.workers, self.dtype, self.device = workers, dtype, device
-        self._pool = None  # the evidence threads, started on first use
+        self._threads: dict = {}  # "pool": the evidence threads, started on first use, shared by regroup()
 
     def close(self) -> None:
         """Stop the evidence threads (a later call starts them again)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        pool = self._threads.pop("pool", None)
+        if pool is not None:
+            pool.shutdown(wait=True)
+
+    def regroup(self, groups) -> ImageEvidence:
+        """The same evidence under other ``groups`` (``(source, settings, members)``), sharing the
+        backgrounds and the threads: the evidence of a subset of the batch elements."""
+        other = copy.copy(self)
+        other.groups = groups
+        return other
 
     def __call__(self, images, appearance: Appearance) -> FrameEvidence:
         """Image evidence in every camera: silhouettes, occluding contours, Fit2DDeformableModel, k_z.
@@ -216,11 +224,11 @@ class ImageEvidence:
         # the cameras' images are independent: extract them in parallel threads (torch and numpy release
         # the GIL), each result in its own slot, so the outcome does not depend on the thread count
         if self.workers > 1 and len(jobs) > 1:
-            if self._pool is None:
+            if "pool" not in self._threads:
                 from concurrent.futures import ThreadPoolExecutor
 
-                self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="evidence")
-            found = list(self._pool.map(extract, [job[2] for job in jobs]))
+                self._threads["pool"] = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="evidence")
+            found = list(self._threads["pool"].map(extract, [job[2] for job in jobs]))
         else:
             found = [extract(job[2]) for job in jobs]
         for (c, seen, _), e in zip(jobs, found):

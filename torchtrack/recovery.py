@@ -338,17 +338,22 @@ def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torc
         continues: itself, or for a renewed row the best row of its group, whose memory it takes
         (:meth:`~torchtrack.tracker.TrackState.take_rows`).
     """
-    from torchtrack.hypotheses import best_rows, merge_and_prune, normalise, reweight
+    from torchtrack.hypotheses import best_rows, distinct_rows, merge_and_prune, normalise, reweight
     from torchtrack.search import limb_dofs, part_tree
+    from torchtrack.tracker import TrackState
 
     H, S = tracker.config.hypotheses, tracker.config.search
     B, D = state.u.shape[0], tracker.model.n_dof
     score = torch.full((B,), float("nan"), dtype=torch.float64)
+    distinct, copies = distinct_rows(state, TrackState(), None, group)  # a copy's score is its original's
+    if distinct is None:
+        distinct, copies = list(range(B)), torch.arange(B)
     for src in sorted(set(tracker.sources)):
-        rows = [b for b in range(B) if tracker.sources[b] == src]
+        rows = [b for b in distinct if tracker.sources[b] == src]
         scorer = views.scorer(src)
-        if bool(scorer.has_view.any()):
-            score[rows] = scorer.score(state.q[rows])
+        if rows and bool(scorer.has_view.any()):
+            score[rows] = scorer.score(state.q[rows]).to(score)
+    score = score[torch.tensor(distinct)[copies]]
     log_w = reweight(log_w, score, group, H.temperature)
     keep, log_w = merge_and_prune(state.q.detach().cpu(), log_w, group, merge_rad=H.merge_rad,
                                   prune_weight=H.prune_weight)

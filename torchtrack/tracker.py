@@ -32,6 +32,7 @@ the evidence settings.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import time
@@ -44,6 +45,7 @@ import torch
 from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appearance
 from torchtrack.config import TrackerConfig, config_to_dict
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
+from torchtrack.hypotheses import distinct_rows
 from torchtrack.matching import Matches
 from torchtrack.measure import FrameEvidence, ImageEvidence, Measurement, MeasureSetup, measure, silhouette_support
 from torchtrack.recovery import FrameViews, LossMemory, explain, manage_hypotheses, reacquire
@@ -121,18 +123,31 @@ class TrackState:
     selected: torch.Tensor | None = None
 
     def take_rows(self, rows: torch.Tensor) -> TrackState:
-        """Row b gets the memory of row ``rows[b]`` ((B,) long): a renewed hypothesis continues its parent."""
-        app = self.appearance
-        if app is not None:
-            B = rows.shape[0]
-            taken = {}
-            for f in dataclasses.fields(app):
-                v = getattr(app, f.name)
-                if torch.is_tensor(v) and v.dim() > 0 and v.shape[0] == B:
-                    taken[f.name] = v[rows.to(v.device)]
-            app = dataclasses.replace(app, **taken)
-        selected = None if self.selected is None else self.selected[rows.to(self.selected.device)]
-        return TrackState(app, selected)
+        """Row b gets the memory of row ``rows[b]`` ((B',) long): a renewed hypothesis continues its parent."""
+        return take_rows(self, rows)
+
+
+def take_rows(value, rows: torch.Tensor):
+    """``value`` with row b of every batch-first tensor taken from row ``rows[b]`` ((B',) long): a
+    tensor, a list (one item per batch element), None, or a tuple or a dataclass of these (the per-frame results:
+    :class:`~torchtrack.appearance.Appearance`, :class:`~torchtrack.filter.EKFState`,
+    :class:`~torchtrack.filter.UpdateResult`, :class:`~torchtrack.measure.Measurement`,
+    :class:`FrameUpdate`, :class:`TrackState`, whose tensors all have the batch first)."""
+    if value is None:
+        return None
+    rows = torch.as_tensor(rows, dtype=torch.long)
+    if torch.is_tensor(value):
+        return value[rows.to(value.device)] if value.dim() > 0 else value
+    if isinstance(value, list):
+        return [value[int(r)] for r in rows]
+    if isinstance(value, tuple):
+        return tuple(take_rows(v, rows) for v in value)
+    if dataclasses.is_dataclass(value):
+        return dataclasses.replace(value, **{f.name: take_rows(getattr(value, f.name), rows)
+                                             for f in dataclasses.fields(value) if f.init})
+    if isinstance(value, (bool, int, float, str)):
+        return value  # a setting of the whole batch
+    raise TypeError(f"cannot take rows of a {type(value).__name__}")
 
 
 @dataclass
@@ -328,6 +343,45 @@ class Tracker:
         """Stop the evidence threads (a later :meth:`observe` starts them again)."""
         self.images.close()
 
+    def subset(self, rows: Sequence[int]) -> Tracker:
+        """The tracker of the batch elements ``rows`` alone, as if built for them: the same model, rig,
+        backgrounds and evidence threads, each element with its own settings and image source.
+
+        The loop runs a frame on the distinct rows of a batch of hypotheses only (their copies take
+        the result), so a shadow or a duplicate hypothesis costs nothing.
+        """
+        rows = tuple(int(r) for r in rows)
+        cache = self.__dict__.setdefault("_subsets", {})
+        if rows in cache:
+            return cache[rows]
+        if len(cache) >= 64:
+            cache.clear()
+        idx = torch.tensor(rows, dtype=torch.long, device=self.Phi.device)
+        sub = copy.copy(self)
+        sub.__dict__.pop("_subsets", None)
+        sub.sources, sub.configs = [self.sources[r] for r in rows], [self.configs[r] for r in rows]
+        sub.config = shared_config(sub.configs)
+        for name in ("Phi", "Qd", "gate_chi2", "lost_nis", "huber", "offset_var", "search_damping"):
+            setattr(sub, name, getattr(self, name).index_select(0, idx))
+        sub.lost_support = [self.lost_support[r] for r in rows]
+        if self.root.dim() == 3:
+            sub.root = self.root.index_select(0, idx)
+            sub._synthesize = functools.partial(self._synthesize.func, *self._synthesize.args,
+                                                **{**self._synthesize.keywords, "root": sub.root})
+            self.selector.meshes  # built once, shared  # noqa: B018
+            sub.selector = copy.copy(self.selector)
+            sub.selector.root = sub.root
+        position = {r: i for i, r in enumerate(rows)}
+        groups = [(src, ev, [position[b] for b in members if b in position]) for src, ev, members in self.images.groups]
+        sub.images = self.images.regroup([g for g in groups if g[2]])
+        sub.setup = dataclasses.replace(
+            self.setup, synthesize=sub._synthesize, meas_var=self.setup.meas_var.index_select(0, idx),
+            eps_scale=self.setup.eps_scale.index_select(0, idx),
+            max_distance_px=self.setup.max_distance_px.index_select(0, idx), sources=tuple(sub.sources),
+        )
+        cache[rows] = sub
+        return sub
+
     # -- the paper's procedures ------------------------------------------------------------------
     def predict(self, state: EKFState) -> EKFState:
         """Predict: propagate mean and covariance by the exact discretisation of u_dot = A u + w."""
@@ -410,26 +464,34 @@ class Tracker:
         group = None if hypotheses is None else torch.as_tensor(hypotheses, dtype=torch.long).cpu()
         log_w = None if group is None else _uniform_log_weights(group)
         best = torch.arange(u_start.shape[0]) if group is None else None
-        if settle is not None and not bool(torch.as_tensor(settle).any()):
-            settle = None
+        if settle is not None:
+            settle = torch.as_tensor(settle, dtype=torch.bool)
+            settle = settle if bool(settle.any()) else None
         for k in range(start, end):
             clock = _Clock()
+            # rows equal bit for bit evolve alike: the frame runs on the distinct ones, copies take their result
+            rows, copies = (None, None) if group is None else distinct_rows(state, track, settle, group)
+            t = self if rows is None else self.subset(rows)
+            own = (state, track, settle, P_start) if rows is None else take_rows((state, track, settle, P_start), rows)
             with clock("predict"):
-                predicted = self.predict(state) if k > start else state
+                predicted = t.predict(own[0]) if k > start else own[0]
             with clock("synthesize"):
-                appearance = self.synthesize_appearance(predicted.q)
+                appearance = t.synthesize_appearance(predicted.q)
             with clock("select"):
-                camera_mask, visibility, observability = self.select_cameras(appearance, predicted.q, track)
+                selection = t.select_cameras(appearance, predicted.q, own[1])
             with clock("evidence"):
                 images = frames(k)
-                evidence = self.observe(images, appearance)
+                evidence = t.observe(images, appearance)
             with clock("match_update"):
-                measure = self.match_and_measure(evidence, camera_mask, appearance, predicted.q)
-                step = self.accept(predicted, evidence, measure, appearance)
+                measure = t.match_and_measure(evidence, selection[0], appearance, predicted.q)
+                step = t.accept(predicted, evidence, measure, appearance)
             if settle is not None and step.update is not None:
                 with clock("settle"):
-                    step = self.settle(step, P_start, settle, camera_mask, images)
+                    step = t.settle(step, own[3], own[2], selection[0], images)
                 settle = None
+            if rows is not None:
+                step, selection = take_rows(step, copies), take_rows(tuple(selection), copies)
+            camera_mask, visibility, observability = selection
             state, track, views = step.state, TrackState(step.appearance, camera_mask), FrameViews(self, images)
             events: list[list[dict]] = [[] for _ in step.status]
             if self.config.search.reacquire and step.update is not None:
