@@ -10,9 +10,10 @@ is used). In one process, alternating the cases ``--repeat`` times, it tracks it
 - ``K=1``: the defaults (``init = "auto"``, re-acquisition on) from the session's true start;
 - ``K=n``: ``[hypotheses] count = n`` for each ``--counts`` above 1;
 
-and prints the per-frame time of each with its ratio to ``given``, and the time of the first-frame
-search from no ``[initial]`` (``search``), as the median over the repeats. CPU time of the process is
-given beside the wall time, since a busy machine slows the wall clock and not the CPU time.
+and prints the per-frame time of each with its ratio to ``given`` and to ``K=1``, and the time of the
+first-frame search from no ``[initial]`` (``search``), as the median over the repeats. The wall time is
+the tracking loop's; the CPU time of the process (each run's start-up included, so its ratios are
+closer to 1) is given beside it, since a busy machine slows the wall clock and not the CPU time.
 """
 
 from __future__ import annotations
@@ -75,10 +76,14 @@ def main(argv: list[str] | None = None) -> int:
             cpu["search"].append(time.process_time() - c0)
         ref = statistics.median(wall["given"])
         ref_cpu = statistics.median(cpu["given"])
-        print(f"{'case':<8} {'ms/frame':>9} {'ratio':>6} {'cpu ms/frame':>13} {'cpu ratio':>9}")
+        one = statistics.median(wall["K=1"]) if "K=1" in wall else float("nan")
+        one_cpu = statistics.median(cpu["K=1"]) if "K=1" in cpu else float("nan")
+        print(f"{'case':<8} {'ms/frame':>9} {'ratio':>6} {'vs K=1':>7} {'cpu ms/frame':>13} {'cpu ratio':>9} "
+              f"{'cpu vs K=1':>10}")
         for name in cases:
             w, c = statistics.median(wall[name]), statistics.median(cpu[name])
-            print(f"{name:<8} {1000 * w:>9.1f} {w / ref:>6.2f} {1000 * c:>13.1f} {c / ref_cpu:>9.2f}")
+            print(f"{name:<8} {1000 * w:>9.1f} {w / ref:>6.2f} {w / one:>7.2f} {1000 * c:>13.1f} {c / ref_cpu:>9.2f} "
+                  f"{c / one_cpu:>10.2f}")
         print(f"first-frame search from no [initial]: {statistics.median(wall['search']):.2f} s wall, "
               f"{statistics.median(cpu['search']):.2f} s CPU (whole run of one frame)")
     return 0

@@ -28,8 +28,8 @@ def archive(tmp_path_factory) -> Path:
     from torchtrack.synth.generate import synthesize
 
     root = tmp_path_factory.mktemp("batch") / "archive"
-    synthesize("groove", root / "a", frames=4, size=(160, 120), progress=False, seed=1)
-    synthesize("groove", root / "x" / "b", frames=4, size=(160, 120), progress=False, seed=2)
+    synthesize("groove", root / "a", frames=4, size=(240, 180), progress=False, seed=1)
+    synthesize("groove", root / "x" / "b", frames=4, size=(240, 180), progress=False, seed=2)
     shutil.copytree(root / "a", root / "x" / "broken")
     (root / "x" / "broken" / "session.toml").write_text("[session\nfps = 30\n")
     return root
@@ -115,7 +115,7 @@ def test_summary_mirrors_tracking_results(grouped):
     assert int(row["tracked"]) == info["frame_counts"]["tracked"]
 
 
-def test_rerun_keeps_finished_sessions_and_redoes_lost_ones(grouped, archive, tmp_path, capsys):
+def test_rerun_keeps_finished_sessions_and_redoes_lost_ones(grouped, single, archive, tmp_path, capsys):
     out = tmp_path / "results"
     shutil.copytree(grouped, out)
     before = (out / "a" / "run.json").stat().st_mtime_ns
@@ -132,9 +132,11 @@ def test_rerun_keeps_finished_sessions_and_redoes_lost_ones(grouped, archive, tm
     assert (out / "x" / "b" / "run.json").is_file()
     assert not list(out.rglob("*.tmp"))
     assert json.loads((out / "x" / "b" / "eval.json").read_text())["frames"] == 4
-    # x/b ran alone this time (batch of 1): its estimate may differ from the batched one by rounding,
-    # which a re-acquisition search of its barely seen left arm can carry a little further
-    _same_summary(_summary(out), _summary(grouped), accuracy_tol=0.1)
+    # a is kept from the grouped run; x/b ran alone this time (a batch of 1), as in the single run: batches
+    # of different sizes round differently, which a weakly observed joint of these small images amplifies
+    rows, kept, alone = _summary(out), _summary(grouped), _summary(single)
+    _same_summary([rows[0], rows[2]], [kept[0], kept[2]])
+    _same_summary([rows[1]], [alone[1]])
 
 
 def test_resume_after_kill_9(archive, single, tmp_path):

@@ -193,7 +193,7 @@ def test_active_selection_in_the_tracking_loop(tmp_path):
     from torchtrack.pipeline import track_sessions
     from torchtrack.synth.generate import synthesize
 
-    session = synthesize("groove", tmp_path / "s", frames=3, size=(160, 120), progress=False)
+    session = synthesize("groove", tmp_path / "s", frames=3, size=(240, 180), progress=False)
     cfg = TrackerConfig().replace(selection={"method": "active"}, output={"progress": False, "tensorboard": False})
     info = track_sessions([session], [tmp_path / "r"], cfg)[0]
     frames = json.loads((tmp_path / "r" / "run.json").read_text())["frames"]

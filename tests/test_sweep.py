@@ -22,6 +22,10 @@ from torchtrack.synth.generate import synthesize
 from torchtrack.tracker import PER_BATCH_SETTINGS, initial_state, shared_config
 
 QUIET = TrackerConfig().replace(output={"progress": False, "tensorboard": False})
+# the per-element settings of a batch, without re-acquisition: at 160x120 the left forearm of these
+# sessions is lost and searched again every frame, which costs seconds a frame and tests nothing about
+# settings (a batch with re-acquisition against single runs: tests/test_tracking.py::test_batch_invariance)
+PLAIN = QUIET.replace(search={"reacquire": False})
 F64 = torch.float64
 
 
@@ -224,7 +228,7 @@ def test_batched_settings_equal_single_runs(sessions, tmp_path):
     """With the region of interest the whole frame (no union effect), each element of a batch of
     settings x sessions gives the results of its setting tracked alone, in float64."""
     a, b = sessions
-    base = QUIET.replace(appearance={"roi_margin_px": 10000})
+    base = PLAIN.replace(appearance={"roi_margin_px": 10000})
     cfgs = [
         base,
         base.replace(filter={"acc_std": 20.0, "damping": 3.0, "meas_std_px": 2.0, "init_q_std": 0.04,
@@ -259,13 +263,13 @@ def test_frames_and_evidence_once_per_session(sessions, tmp_path, monkeypatch):
     monkeypatch.setattr(torchtrack.evidence, "extract_evidence",
                         lambda *a, **kw: extractions.append(1) or real_extract(*a, **kw))
     a, _ = sessions
-    cfgs = [QUIET, QUIET.replace(filter={"acc_std": 20.0}), QUIET.replace(matching={"eps_scale": 0.6})]
+    cfgs = [PLAIN, PLAIN.replace(filter={"acc_std": 20.0}), PLAIN.replace(matching={"eps_scale": 0.6})]
     track_sessions([a] * 3, [tmp_path / f"r{i}" for i in range(3)], cfgs)
     assert len(reads) == 5 * 3 and len(set(reads)) == 15  # 5 frames x 3 cameras
     assert len(extractions) == 5 * 3
     reads.clear()
     extractions.clear()
-    cfgs[2] = QUIET.replace(evidence={"unsupported_weight": 0.9})
+    cfgs[2] = PLAIN.replace(evidence={"unsupported_weight": 0.9})
     track_sessions([a] * 3, [tmp_path / f"s{i}" for i in range(3)], cfgs)
     assert len(reads) == 15 and len(extractions) == 2 * 15
     reads.clear()
@@ -278,7 +282,7 @@ def test_separate_evidence_equals_single_runs(sessions, tmp_path):
     """Without shared evidence every element keeps its own region of interest: single-run results exactly."""
     a, _ = sessions
     plain = {"huber": 0.0} if hasattr(QUIET.filter, "huber") else {}  # a robust threshold of 0: least squares
-    cfgs = [QUIET, QUIET.replace(filter={"acc_std": 20.0, "meas_std_px": 2.0, **plain}, matching={"eps_scale": 0.7})]
+    cfgs = [PLAIN, PLAIN.replace(filter={"acc_std": 20.0, "meas_std_px": 2.0, **plain}, matching={"eps_scale": 0.7})]
     outs = [tmp_path / "batch" / str(c) for c in range(2)]
     track_sessions([a, a], outs, cfgs, dtype=F64, share_evidence=False)
     for c, out in enumerate(outs):

@@ -153,9 +153,12 @@ def match_points(
             order = torch.sort(cand_c.to(torch.int8), dim=-1, descending=True, stable=True).indices[:, :Nc]
             uv_c = torch.gather(appearance.uv[sl, c], 1, order.unsqueeze(-1).expand(-1, Nc, 2))
             n_c = torch.gather(appearance.n_cam[sl, c], 1, order.unsqueeze(-1).expand(-1, Nc, 3))
-            eps_c = torch.gather(eps[sl], 1, order)
-            eps_c = torch.where(torch.gather(cand_c, 1, order), eps_c, 2.0)  # padding: n . k_z >= 2 never holds
-            centre = uv_c.mean(1, keepdim=True)
+            real = torch.gather(cand_c, 1, order)
+            eps_c = torch.where(real, torch.gather(eps[sl], 1, order), 2.0)  # padding: n . k_z >= 2 never holds
+            # the centre of each element's own candidates: the padding (set by the other elements of the
+            # chunk) must not change an element's rounding
+            w = real.to(uv_c.dtype).unsqueeze(-1)
+            centre = (uv_c * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1.0)
             z_c, u_c = obs.z[sl, c] - centre, uv_c - centre
             score = torch.baddbmm((u_c * u_c).sum(-1).unsqueeze(1), z_c, u_c.transpose(1, 2), alpha=-2.0)
             fails = torch.sign(eps_c.unsqueeze(1) - obs.k[sl, c] @ n_c.transpose(1, 2)).clamp_(min=0.0)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from torchtrack.search.refine import refine_pose
@@ -217,12 +218,12 @@ def _niches(pop: torch.Tensor, scores: torch.Tensor, width: torch.Tensor, k: int
     range in some joint (filled up with the best of the rest): several basins survive a round, so the
     search does not collapse into the first that looks good."""
     order = torch.argsort(scores)[: 8 * k]  # the elites come from the best few
-    x = pop[order] / width.clamp_min(1e-9)
+    x = (pop[order] / width.clamp_min(1e-9)).cpu().numpy()  # a loop of small steps: numpy's are cheaper
     chosen = [0]
     for i in range(1, len(order)):
         if len(chosen) == k:
             break
-        if bool(((x[chosen] - x[i]).abs().amax(1) > radius).all()):
+        if bool((np.abs(x[chosen] - x[i]).max(1) > radius).all()):
             chosen.append(i)
     if len(chosen) < k:
         rest = [i for i in range(len(order)) if i not in set(chosen)]
