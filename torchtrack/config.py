@@ -391,9 +391,10 @@ class HypothesesSettings:
     """Several hypotheses per session, tracked as rows of the filter's batch.
 
     Attributes:
-        count: hypotheses per session (1: a single estimate, no weighting). Each costs about one
-            more session's appearance, selection, matching and update per frame (the images and
-            their evidence are shared).
+        count: hypotheses per session (1: a single estimate, no weighting). Each distinct one costs
+            about one more session's appearance, selection, matching and update per frame (the images
+            and their evidence are shared); a row that copies another (a shadow of the best while no
+            part is weakly observed) costs nothing.
         temperature: the silhouette score difference that divides a hypothesis' weight by e at
             each frame (weights follow exp(-score / temperature), the score of
             :class:`~torchtrack.search.SilhouetteScorer`). Lower it to follow the best fit faster.

@@ -8,7 +8,9 @@ score of :class:`~torchtrack.search.SilhouetteScorer`; rows whose joints all agr
 ``merge_rad`` merge (their weights add, the lower-weight row is freed), rows whose weight falls
 below ``prune_weight`` are freed, and every free row is given a new hypothesis: an alternative of
 the pose search where one is at hand, else the best row with the joints of its weakly observed
-parts drawn anew around it. The best row of each session is the session's estimate.
+parts drawn anew around it. The best row of each session is the session's estimate. Rows that
+copy another bit for bit (:func:`distinct_rows`) are computed once by the tracker's loop, so a
+shadow hypothesis costs nothing and K equal hypotheses give the result of one.
 
 The functions here are pure: they take weights and states as tensors and return new ones.
 """

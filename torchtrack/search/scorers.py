@@ -300,21 +300,30 @@ class HullScorer:
             for n in model.part_names
         ]
         self.part_link = model.part_link.tolist()
+        self._points_t = [p.detach().float().cpu().t().contiguous() for p in self.points]  # (3, M) per part
+        self._first: torch.Tensor | None = None  # score()'s grid of first samples, _NO_SAMPLE between calls
 
     def _voxels(self, q: torch.Tensor, parts: list[int]) -> torch.Tensor:
-        """(N, M) flat voxel index of the samples of ``parts`` at ``q: (N, D)`` (the extra slot off the grid)."""
-        with torch.no_grad():
-            T = self.model.link_poses(q, self.root)
-            X = torch.cat([
-                torch.einsum("nij,mj->nmi", T[:, self.part_link[p], :3, :3], self.points[p])
-                + T[:, None, self.part_link[p], :3, 3]
-                for p in parts
-            ], 1)
-        ijk = ((X.detach().float().cpu() - self._lo32) * (1.0 / self.voxel)).floor().to(torch.int32)
+        """(N, M) flat voxel index of the samples of ``parts`` at ``q: (N, D)`` (the extra slot off the grid).
+
+        Each coordinate of the samples is one matrix product straight into voxel units (an (N, M)
+        plane, contiguous), not an (N, M, 3) array: the CPU's elementwise kernels vectorise over long
+        rows, not over a last axis of 3.
+        """
         nx, ny, nz = self.shape
-        ok = ((ijk >= 0) & (ijk < self._shape32)).all(-1)
-        flat = (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
-        return torch.where(ok, flat, nx * ny * nz)
+        with torch.no_grad():
+            T = self.model.link_poses(q, self.root).detach().float().cpu()
+            inv = 1.0 / self.voxel
+            R = T[..., :3, :3] * inv  # (N, L, 3, 3): world axes in voxels
+            off = (T[..., :3, 3] - self._lo32) * inv  # (N, L, 3): link origins in voxel coordinates
+            out = []
+            for p in parts:
+                link, pts = self.part_link[p], self._points_t[p]
+                f = [torch.addmm(off[:, link, i:i + 1], R[:, link, i, :], pts).floor_() for i in range(3)]
+                ok = (f[0] >= 0) & (f[0] < nx) & (f[1] >= 0) & (f[1] < ny) & (f[2] >= 0) & (f[2] < nz)
+                flat = f[0].mul_(ny).add_(f[1]).mul_(nz).add_(f[2])  # exact: integers below 2^24
+                out.append(torch.where(ok, flat, float(nx * ny * nz)))
+        return torch.cat(out, 1).to(torch.int32)
 
     def render(self, q: torch.Tensor, parts: list[int], base=None) -> torch.Tensor:
         """(N, V + 1) bool occupancy of the voxels by ``parts`` at ``q: (N, D)``."""
@@ -332,15 +341,30 @@ class HullScorer:
             base = base.mask(self)
         if base is not None:
             w = torch.where(base & torch.cat([self.hull, torch.zeros(1, dtype=torch.bool)]), torch.zeros(()), w)
+        # each voxel counted once: the first sample in it, found on a grid of a few candidates' voxels that
+        # holds the lowest sample index of each (kept between calls, a fresh one costs its page faults, and
+        # only the cells written are reset), so the cost grows with the samples, not with the voxels
+        w = w.double()
+        rows = max(1, min(chunk, 2_000_000 // len(w)))
+        if self._first is None or self._first.shape != (rows, len(w)):
+            self._first = torch.full((rows, len(w)), _NO_SAMPLE, dtype=torch.int32)
         out = []
         for i in range(0, q.shape[0], chunk):
-            idx = torch.sort(self._voxels(q[i:i + chunk], parts), dim=1).values
-            first = torch.ones_like(idx, dtype=torch.bool)
-            first[:, 1:] = idx[:, 1:] != idx[:, :-1]  # each voxel once
-            out.append((w[idx.long()] * first).sum(1).double())
+            idx = self._voxels(q[i:i + chunk], parts).long()
+            order = torch.arange(idx.shape[1], dtype=torch.int32).expand(min(rows, len(idx)), -1)
+            for j in range(0, len(idx), rows):
+                part = idx[j:j + rows]
+                seen = order[: len(part)]
+                grid = self._first[: len(part)].scatter_reduce_(1, part, seen, "amin")
+                first = grid.gather(1, part) == seen
+                out.append((w[part] * first).sum(1))
+                grid.scatter_(1, part, _NO_SAMPLE)
         base_explained = 0.0 if base is None else float((base[:-1] & self.hull).sum())
         total = torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
         return (self.size - base_explained + total) / max(self.size, 1.0)
+
+
+_NO_SAMPLE = 2**31 - 1  # a voxel of HullScorer's grid that no sample has reached
 
 
 def _carve(cams, sils, lo: torch.Tensor, step: float, shape) -> tuple[torch.Tensor, torch.Tensor]:
