@@ -121,6 +121,25 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibration_import(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from torchtrack.camera import save_calibration
+    from torchtrack.camera.importers import import_calibration
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise TorchtrackError(out, "exists; pass --overwrite to replace it")
+    if out.is_dir():
+        raise TorchtrackError(out, "is a folder: give the calibration file to write")
+    rig = import_calibration(args.file, args.from_format, units=args.units, binning=args.binning)
+    save_calibration(rig, out, metadata={"imported_from": Path(args.file).name, "format": args.from_format})
+    for name, (w, h), K in zip(rig.names, rig.sizes.tolist(), rig.K.tolist()):
+        print(f"{name}: {w}x{h}, f = {K[0][0]:.1f} / {K[1][1]:.1f} px, centre ({K[0][2]:.1f}, {K[1][2]:.1f})")
+    print(f"wrote {out} ({len(rig.names)} cameras)")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from torchtrack.demo import run_demo
 
@@ -194,6 +213,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
     p.add_argument("--config", help=_CONFIG_HELP)
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("calibration", help="calibration files: import another tool's")
+    csub = p.add_subparsers(dest="calibration_command", required=True, metavar="ACTION")
+    c = csub.add_parser("import", help="write another tool's calibration as calibration.toml")
+    c.add_argument("file", help="the calibration file (Qualisys .qca.txt, Pose2Sim or anipose .toml)")
+    c.add_argument("--from", dest="from_format", required=True, choices=("qualisys", "pose2sim", "anipose"),
+                   help="the file's format")
+    c.add_argument("--out", required=True, help="the calibration.toml to write")
+    c.add_argument("--units", choices=("mm", "m"), help="the file's translation unit (default: the format's own)")
+    c.add_argument("--binning", type=int, default=1, help="Qualisys: the cameras' pixel binning (default 1)")
+    c.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    c.set_defaults(func=_cmd_calibration_import)
 
     import importlib
 
