@@ -132,3 +132,126 @@ def test_command_refuses_without_losing_anything(tmp_path, capsys):
     assert "Calib.qca.txt" in capsys.readouterr().err and not (tmp_path / "y.toml").exists()
     assert main(["calibration", "import", str(DEMO), "--from", "qualisys", "--out", str(out), "--overwrite"]) == 0
     assert load_calibration(out).names == ("cam01", "cam02", "cam03", "cam04")
+
+
+# The camera of the hand computation above in OpenCV's convention: x_cam = R x_world + t with R's rows
+# the camera's x (1, 0, 0), y (0, 0, -1) (down) and z (0, 1, 0) (ahead) axes, t = -R (0, -3, 1).
+_R_CV = "1, 0, 0, 0, 0, -1, 0, 1, 0"
+_YAML = """%YAML:1.0
+---
+image_width: 1080
+image_height: 1920
+camera_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 1600., 0., 540., 0., 1600., 960., 0., 0., 1. ]
+distortion_coefficients: !!opencv-matrix
+   rows: 1
+   cols: 5
+   dt: d
+   data: [ 0., 0., 0., 0., 0. ]
+R: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ {R} ]
+tvec: !!opencv-matrix
+   rows: 3
+   cols: 1
+   dt: d
+   data: [ {t} ]
+"""
+_XML = """<?xml version="1.0"?>
+<opencv_storage>
+<image_width>1080</image_width>
+<image_height>1920</image_height>
+<camera_matrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols><dt>d</dt>
+  <data>1600. 0. 540. 0. 1600. 960. 0. 0. 1.</data></camera_matrix>
+<distortion_coefficients type_id="opencv-matrix"><rows>5</rows><cols>1</cols><dt>d</dt>
+  <data>0. 0. 0. 0. 0.</data></distortion_coefficients>
+<R type_id="opencv-matrix"><rows>3</rows><cols>3</cols><dt>d</dt><data>{R}</data></R>
+<tvec type_id="opencv-matrix"><rows>3</rows><cols>1</cols><dt>d</dt><data>{t}</data></tvec>
+</opencv_storage>
+"""
+
+
+@pytest.mark.parametrize(("kind", "template"), [("yml", _YAML), ("xml", _XML)])
+def test_opencv_files_project_as_computed_by_hand(tmp_path, kind, template):
+    sep = ", " if kind == "yml" else " "
+    path = tmp_path / f"front.{kind}"
+    path.write_text(template.format(R=_R_CV.replace(", ", sep), t=sep.join(["0", "1", "3"])))
+    rig = import_calibration(path, "opencv")
+    assert rig.names == ("front",) and rig.sizes.tolist() == [[1080, 1920]]
+    uv = rig.project(torch.tensor([[0.5, 0.0, 1.2]], dtype=torch.float64))[0, 0]
+    np.testing.assert_allclose(uv.numpy(), [540 + 1600 * 0.5 / 3, 960 - 1600 * 0.2 / 3], atol=1e-9)
+    mm = tmp_path / f"mm.{kind}"
+    mm.write_text(template.format(R=_R_CV.replace(", ", sep), t=sep.join(["0", "1000", "3000"])))
+    with pytest.raises(CalibrationError, match="--units mm"):
+        import_calibration(mm, "opencv")
+    assert torch.allclose(import_calibration(mm, "opencv", units="mm").t, rig.t)
+
+
+def test_opencv_intrinsics_and_extrinsics_of_several_cameras(tmp_path):
+    """EasyMocap's pair of files: names, K_/dist_ and sizes in one, R_ (Rodrigues) or Rot_ and T_ in the other."""
+    intri = tmp_path / "intri.yml"
+    intri.write_text("""%YAML:1.0
+---
+names:
+  - "a"
+  - "b"
+K_a: !!opencv-matrix
+  rows: 3
+  cols: 3
+  dt: d
+  data: [1600., 0., 540., 0., 1600., 960., 0., 0., 1.]
+dist_a: !!opencv-matrix
+  rows: 5
+  cols: 1
+  dt: d
+  data: [-0.1, 0.01, 0., 0., 0.]
+W_a: 1080
+H_a: 1920
+K_b: !!opencv-matrix
+  rows: 3
+  cols: 3
+  dt: d
+  data: [800., 0., 320., 0., 800., 240., 0., 0., 1.]
+size_b: [640, 480]
+""")
+    extri = tmp_path / "extri.yml"
+    extri.write_text(f"""%YAML:1.0
+---
+Rot_a: !!opencv-matrix
+  rows: 3
+  cols: 3
+  dt: d
+  data: [{_R_CV}]
+T_a: !!opencv-matrix
+  rows: 3
+  cols: 1
+  dt: d
+  data: [0., 1., 3.]
+R_b: !!opencv-matrix
+  rows: 3
+  cols: 1
+  dt: d
+  data: [0., 0., 0.]
+T_b: !!opencv-matrix
+  rows: 3
+  cols: 1
+  dt: d
+  data: [0., 0., 2.]
+""")
+    out = tmp_path / "calibration.toml"
+    assert main(["calibration", "import", str(intri), str(extri), "--from", "opencv", "--out", str(out)]) == 0
+    rig = load_calibration(out)
+    assert rig.names == ("a", "b") and rig.sizes.tolist() == [[1080, 1920], [640, 480]]
+    np.testing.assert_allclose(rig.dist[0].numpy(), [-0.1, 0.01, 0, 0, 0])
+    uv = rig.project(torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64))[:, 0]  # a's centre; 2 m before b
+    np.testing.assert_allclose(uv.numpy(), [[540, 960], [320, 240]], atol=1e-9)
+    intri.write_text(intri.read_text().replace("size_b: [640, 480]\n", ""))
+    with pytest.raises(CalibrationError, match="camera 'b': no image size"):
+        import_calibration(intri, "opencv", more=[extri])
+    with pytest.raises(CalibrationError, match="extri.yml.*one pose2sim file"):
+        import_calibration(out, "pose2sim", more=[extri])

@@ -132,8 +132,10 @@ def _cmd_calibration_import(args: argparse.Namespace) -> int:
         raise TorchtrackError(out, "exists; pass --overwrite to replace it")
     if out.is_dir():
         raise TorchtrackError(out, "is a folder: give the calibration file to write")
-    rig = import_calibration(args.file, args.from_format, units=args.units, binning=args.binning)
-    save_calibration(rig, out, metadata={"imported_from": Path(args.file).name, "format": args.from_format})
+    first, *more = args.files
+    rig = import_calibration(first, args.from_format, units=args.units, binning=args.binning, more=more)
+    save_calibration(rig, out, metadata={"imported_from": [Path(f).name for f in args.files],
+                                         "format": args.from_format})
     for name, (w, h), K in zip(rig.names, rig.sizes.tolist(), rig.K.tolist()):
         print(f"{name}: {w}x{h}, f = {K[0][0]:.1f} / {K[1][1]:.1f} px, centre ({K[0][2]:.1f}, {K[1][2]:.1f})")
     print(f"wrote {out} ({len(rig.names)} cameras)")
@@ -217,8 +219,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibration", help="calibration files: import another tool's")
     csub = p.add_subparsers(dest="calibration_command", required=True, metavar="ACTION")
     c = csub.add_parser("import", help="write another tool's calibration as calibration.toml")
-    c.add_argument("file", help="the calibration file (Qualisys .qca.txt, Pose2Sim or anipose .toml)")
-    c.add_argument("--from", dest="from_format", required=True, choices=("qualisys", "pose2sim", "anipose"),
+    c.add_argument("files", nargs="+", metavar="FILE",
+                   help="the calibration file (Qualisys .qca.txt; OpenCV .yml/.xml, intrinsics then extrinsics; "
+                        "Pose2Sim or anipose .toml)")
+    c.add_argument("--from", dest="from_format", required=True,
+                   choices=("qualisys", "opencv", "pose2sim", "anipose"),
                    help="the file's format")
     c.add_argument("--out", required=True, help="the calibration.toml to write")
     c.add_argument("--units", choices=("mm", "m"), help="the file's translation unit (default: the format's own)")

@@ -14,11 +14,22 @@ as the project's own ``calibration.toml`` (:func:`~torchtrack.camera.save_calibr
   ``--binning`` factor divides both, for a camera that bins pixels. The distortion coefficients are
   divided by 64 as well, as Pose2Sim reads them (``Pose2Sim/calibration.py``, ``read_qca``); the
   demo calibration of ``data/pose2sim-demo`` was written by that tool, and this keeps its projection.
+* ``opencv``: the YAML or XML files of OpenCV's ``cv::FileStorage`` (one or several files, merged:
+  an intrinsics and an extrinsics file). A file with a ``names`` list holds several cameras, as
+  EasyMocap and Pose2Sim write them: ``K_<name>``, ``dist_<name>``, ``R_<name>`` (Rodrigues) or
+  ``Rot_<name>`` (matrix), ``T_<name>``, and the image size as ``W_<name>``/``H_<name>`` or
+  ``size_<name>``. Otherwise the file is one camera (named after the file) with the keys of OpenCV's
+  calibration sample: ``camera_matrix`` (or ``K``), ``distortion_coefficients`` (or ``dist``, ``D``),
+  ``rvec`` or a rotation matrix ``R``, ``tvec`` (or ``T``), ``image_width``/``image_height`` (or
+  ``image_size``). The rotation and translation map world to camera, as ``cv::solvePnP`` gives them.
+  A camera without an image size in the file is refused: OpenCV files often have none, and guessing
+  it from the principal point is wrong for most cameras.
 * ``pose2sim``, ``anipose``: the ``calibration.toml`` those tools write (the project's own format):
   checked as :func:`~torchtrack.camera.load_calibration` checks it, and written back normalised.
 
 Units: ``--units mm`` or ``m`` states the translation unit of the file (default: Qualisys mm,
-TOML m). Cameras come out in the file's order, except Qualisys's, which come in the natural order of
+TOML m; OpenCV files have no unit, so one is required where a translation exceeds 50, which no
+metre rig has). Cameras come out in the file's order, except Qualisys's, which come in the natural order of
 their names (``cam2`` before ``cam10``), as Pose2Sim orders them.
 """
 
@@ -26,21 +37,21 @@ from __future__ import annotations
 
 import math
 import re
-import xml.etree.ElementTree as ET
 from os import PathLike
 from pathlib import Path
 
 import numpy as np
 import torch
+from defusedxml import ElementTree as ET
 
 from torchtrack.camera.calibration import load_calibration
 from torchtrack.camera.pinhole import Cameras, matrix_to_rodrigues
 from torchtrack.errors import CalibrationError
 
-__all__ = ["FORMATS", "read_qualisys", "import_calibration"]
+__all__ = ["FORMATS", "read_qualisys", "read_opencv", "import_calibration"]
 
 #: the formats :func:`import_calibration` reads
-FORMATS = ("qualisys", "pose2sim", "anipose")
+FORMATS = ("qualisys", "opencv", "pose2sim", "anipose")
 
 #: Qualisys stores intrinsics (and, as Pose2Sim reads them, distortions) in 1/64 pixel
 QUALISYS_SUBPIXEL = 64.0
@@ -85,7 +96,7 @@ def read_qualisys(path: str | PathLike, *, binning: int = 1, units: str = "mm") 
         root = ET.parse(path).getroot()
     except FileNotFoundError:
         raise CalibrationError(path, "no such file") from None
-    except (ET.ParseError, UnicodeDecodeError) as e:
+    except (ET.ParseError, UnicodeDecodeError, ValueError) as e:
         raise CalibrationError(path, f"not a Qualisys XML calibration: {e}") from None
     except OSError as e:
         raise CalibrationError(path, f"cannot read: {e.strerror or e}") from None
@@ -140,11 +151,172 @@ def read_qualisys(path: str | PathLike, *, binning: int = 1, units: str = "mm") 
                    rvec=matrix_to_rodrigues(R), dtype=torch.float64)
 
 
-def import_calibration(path: str | PathLike, fmt: str, *, units: str | None = None, binning: int = 1) -> Cameras:
+def _opencv_matrix(rows, cols, data, where: str, path: Path) -> np.ndarray:
+    try:
+        a = np.asarray(data, dtype=np.float64).reshape(int(rows), int(cols))
+    except (TypeError, ValueError):
+        raise CalibrationError(path, f"{where}: an opencv-matrix whose data is not {rows} x {cols} numbers") from None
+    return a
+
+
+def _read_opencv_yaml(path: Path, text: str) -> dict:
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def matrix(loader, node):
+        m = loader.construct_mapping(node, deep=True)
+        return _opencv_matrix(m.get("rows"), m.get("cols"), m.get("data"), "YAML", path)
+
+    Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", matrix)
+    body = "\n".join(line for line in text.splitlines() if not line.startswith("%YAML"))  # OpenCV's "%YAML:1.0"
+    try:
+        doc = yaml.load(body, Loader=Loader)  # noqa: S506 - a SafeLoader with one constructor added
+    except yaml.YAMLError as e:
+        raise CalibrationError(path, f"not an OpenCV YAML file: {str(e).splitlines()[0]}") from None
+    if not isinstance(doc, dict):
+        raise CalibrationError(path, "not an OpenCV YAML file: no top-level mapping")
+    return doc
+
+
+def _read_opencv_xml(path: Path, text: str) -> dict:
+    try:
+        root = ET.fromstring(text)
+    except (ET.ParseError, ValueError) as e:
+        raise CalibrationError(path, f"not an OpenCV XML file: {e}") from None
+    if root.tag != "opencv_storage":
+        raise CalibrationError(path, f"not an OpenCV XML file: the root is <{root.tag}>, not <opencv_storage>")
+    doc: dict = {}
+    for el in root:
+        if el.get("type_id") == "opencv-matrix":
+            data = (el.findtext("data") or "").split()
+            doc[el.tag] = _opencv_matrix(el.findtext("rows"), el.findtext("cols"), data, f"<{el.tag}>", path)
+        elif len(el):  # a sequence: <names><_>"a"</_>...</names>
+            doc[el.tag] = [(c.text or "").strip().strip('"') for c in el]
+        else:
+            words = (el.text or "").split()
+            try:
+                doc[el.tag] = [float(w) for w in words] if len(words) > 1 else float(words[0])
+            except (ValueError, IndexError):
+                doc[el.tag] = (el.text or "").strip().strip('"')
+    return doc
+
+
+def _first(doc: dict, keys: tuple[str, ...]):
+    for k in keys:
+        if k in doc:
+            return doc[k]
+    return None
+
+
+def _opencv_camera(doc: dict, name: str, suffix: str, path: Path) -> dict:
+    """One camera's values from the keys of ``doc`` ending in ``suffix`` (``""``: OpenCV's sample keys)."""
+    where = f"camera {name!r}"
+
+    def keys(*prefixes: str) -> tuple[str, ...]:
+        return tuple(k + suffix for k in prefixes)
+
+    def array(keys_, what: str, required: bool = True):
+        v = _first(doc, keys_)
+        if v is None:
+            if required:
+                raise CalibrationError(path, f"{where}: no {what} (looked for {', '.join(keys_)})")
+            return None
+        a = np.asarray(v, dtype=np.float64)
+        if not np.isfinite(a).all():
+            raise CalibrationError(path, f"{where}: {keys_[0]} is not finite")
+        return a
+
+    if suffix:
+        K = array(keys("K_"), "intrinsic matrix")
+        dist = array(keys("dist_", "D_"), "distortion", required=False)
+        rot = array(keys("Rot_", "R_"), "rotation")
+        t = array(keys("T_", "t_"), "translation")
+        size = array(keys("size_", "image_size_"), "image size", required=False)
+        if size is None and (f"W_{name}" in doc and f"H_{name}" in doc):
+            size = np.array([float(doc[f"W_{name}"]), float(doc[f"H_{name}"])])
+    else:
+        K = array(("camera_matrix", "cameraMatrix", "K", "intrinsic"), "intrinsic matrix")
+        dist = array(("distortion_coefficients", "dist_coeffs", "distCoeffs", "dist", "D"), "distortion", False)
+        rot = array(("rvec", "R", "rotation"), "rotation")
+        t = array(("tvec", "T", "translation"), "translation")
+        size = array(("image_size", "size"), "image size", required=False)
+        if size is None and "image_width" in doc and "image_height" in doc:
+            size = np.array([float(doc["image_width"]), float(doc["image_height"])])
+    if K.shape != (3, 3):
+        raise CalibrationError(path, f"{where}: the intrinsic matrix is {K.shape}, not 3 x 3")
+    if size is None or size.size != 2:
+        raise CalibrationError(path, f"{where}: no image size in the file (give W/H or image_width/image_height)")
+    dist = np.zeros(5) if dist is None else dist.reshape(-1)
+    if len(dist) not in (4, 5, 8, 12, 14) or (dist[5:] != 0).any():
+        raise CalibrationError(path, f"{where}: distortion must be OpenCV's k1 k2 p1 p2 [k3], got {len(dist)} values")
+    dist = np.concatenate([dist[:5], np.zeros(5 - min(5, len(dist)))])
+    if rot.size == 9:
+        R = rot.reshape(3, 3)
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
+            raise CalibrationError(path, f"{where}: the 3 x 3 rotation is not a rotation")
+        rvec = matrix_to_rodrigues(torch.from_numpy(R.copy())).numpy()
+    elif rot.size == 3:
+        rvec = rot.reshape(3)
+    else:
+        raise CalibrationError(path, f"{where}: the rotation has {rot.size} values (3 or 9 expected)")
+    if t.size != 3:
+        raise CalibrationError(path, f"{where}: the translation has {t.size} values, not 3")
+    return dict(name=name, K=K, dist=dist, rvec=rvec, t=t.reshape(3), size=size.reshape(2))
+
+
+def read_opencv(paths, *, units: str | None = None) -> Cameras:
+    """OpenCV ``FileStorage`` YAML or XML calibration files, merged, as a rig (float64, CPU).
+
+    Args:
+        paths: one file or several (an intrinsics and an extrinsics file).
+        units: the translation unit, ``"mm"`` or ``"m"``; required when a translation exceeds 50.
+
+    Raises:
+        CalibrationError: one line naming the file and the camera at fault.
+    """
+    paths = [Path(p) for p in ([paths] if isinstance(paths, (str, PathLike)) else paths)]
+    doc: dict = {}
+    for path in paths:
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise CalibrationError(path, "no such file") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise CalibrationError(path, f"cannot read: {getattr(e, 'strerror', None) or e}") from None
+        head = text.lstrip()[:64]
+        doc.update(_read_opencv_xml(path, text) if head.startswith("<") else _read_opencv_yaml(path, text))
+    path = paths[0]
+    if "names" in doc:
+        names = [str(n) for n in doc["names"]]
+        cams = [_opencv_camera(doc, n, n, path) for n in names]  # the keys K_<name>, ...
+    else:
+        cams = [_opencv_camera(doc, path.name.split(".")[0], "", path)]
+    if not cams:
+        raise CalibrationError(path, "the 'names' list is empty")
+    if units is None:
+        if max(float(np.abs(c["t"]).max()) for c in cams) > 50:
+            raise CalibrationError(path, "translations beyond 50: give their unit (--units mm or --units m)")
+        units = "m"
+    if units not in _UNITS:
+        raise CalibrationError(path, f"units must be one of {', '.join(_UNITS)}, got {units!r}")
+    for c in cams:
+        c["t"] = c["t"] * _UNITS[units]
+        if (c["size"] <= 0).any() or (c["size"] != np.round(c["size"])).any():
+            raise CalibrationError(path, f"camera {c['name']!r}: image size {c['size'].tolist()} is not whole pixels")
+    f64 = lambda k: torch.from_numpy(np.stack([c[k] for c in cams]))  # noqa: E731
+    return Cameras([c["name"] for c in cams], f64("K"), f64("dist"), None, f64("t"), f64("size").to(torch.int64),
+                   rvec=f64("rvec"), dtype=torch.float64)
+
+
+def import_calibration(path: str | PathLike, fmt: str, *, units: str | None = None, binning: int = 1,
+                       more=()) -> Cameras:
     """The rig of a calibration file of another tool (:data:`FORMATS`), float64 on the CPU.
 
     Args:
         path: the file.
+        more: further files of the same calibration (OpenCV: an extrinsics file beside the intrinsics).
         fmt: its format.
         units: the unit of its translations, ``"mm"`` or ``"m"`` (default: the format's own, Qualisys
             mm, the TOML formats m).
@@ -153,13 +325,17 @@ def import_calibration(path: str | PathLike, fmt: str, *, units: str | None = No
     Raises:
         CalibrationError: an unknown format, or the file's fault, in one line naming it.
     """
-    path = Path(path)
+    path, more = Path(path), [Path(p) for p in more]
     if fmt not in FORMATS:
         raise CalibrationError(path, f"unknown calibration format {fmt!r}; choose from {', '.join(FORMATS)}")
+    if fmt != "opencv" and more:
+        raise CalibrationError(more[0], f"one {fmt} file is a whole calibration: give only {path.name}")
     if fmt == "qualisys":
         return read_qualisys(path, binning=binning, units=units or "mm")
     if binning != 1:
         raise CalibrationError(path, f"--binning applies to Qualisys calibrations, not to {fmt}")
+    if fmt == "opencv":
+        return read_opencv([path, *more], units=units)
     rig = load_calibration(path)
     units = units or "m"
     if units not in _UNITS:
