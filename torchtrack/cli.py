@@ -238,6 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("batch", "track every session of an archive (resumable; local workers or Ray)"),
         ("sweep", "run a config sweep over sessions and rank the settings"),
         ("acquire", "estimate the subject's model from a session's images (the modelling phase)"),
+        ("background", "estimate a session's background plate from its frames (no empty plate filmed)"),
     ):
         mod = importlib.import_module(f"torchtrack.{name}")  # light modules: heavy imports are deferred
         p = sub.add_parser(name, help=text)

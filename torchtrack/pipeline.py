@@ -292,6 +292,7 @@ def track_sessions(
     backgrounds = [
         [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
     ]
+    known = [[None if s.has_masks else s.background_known(c) for c in cameras.names] for s in opened]
     # K hypotheses of every session: K rows of the batch sharing its image source
     K = config.hypotheses.count
     group = torch.arange(len(sessions)).repeat_interleave(K)
@@ -299,7 +300,7 @@ def track_sessions(
     row_configs = [configs[int(g)] for g in group]
     tracker = Tracker(
         model, cameras, row_configs, first.fps, root, backgrounds, sources=row_sources,
-        share_evidence=share_evidence,
+        share_evidence=share_evidence, known=known,
     )
     source = _frame_source(opened, cameras)
     try:

@@ -239,6 +239,8 @@ class Tracker:
         share_evidence: extract the evidence of a source once for all its elements with the same evidence
             settings, in the union of their regions of interest; with False every element gets its own, in
             its own region, as if tracked alone (exact, slower).
+        known: ``known[s][c]``, the pixels (H, W) bool of each background that are known (an estimated
+            plate, :mod:`torchtrack.evidence.plate`), or None where all are; default: all.
 
     Example:
         Two settings of one session, its frames decoded once per frame::
@@ -258,6 +260,7 @@ class Tracker:
         *,
         sources: Sequence[int] | None = None,
         share_evidence: bool = True,
+        known=None,
     ):
         from torchtrack.evidence import BackgroundModel
 
@@ -308,11 +311,12 @@ class Tracker:
                 BackgroundModel(torch.zeros(1, sizes[c][1], sizes[c][0]), torch.tensor(0.0), margin=0.5)
                 if bg is None
                 else BackgroundModel.from_images(
-                    torch.as_tensor(bg, dtype=torch.float32), k_sigma=ev.k_sigma, margin=ev.margin
+                    torch.as_tensor(bg, dtype=torch.float32), k_sigma=ev.k_sigma, margin=ev.margin,
+                    known=None if known is None or known[s][c] is None else torch.as_tensor(known[s][c]),
                 )
                 for c, bg in enumerate(row)
             ]
-            for row in backgrounds
+            for s, row in enumerate(backgrounds)
         ]
         has_images = tuple(any(bg is not None for bg in row) for row in backgrounds)  # else precomputed masks
         K = self.cameras.K.to(device="cpu", dtype=torch.float32)  # image evidence runs on the CPU

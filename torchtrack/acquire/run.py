@@ -65,7 +65,8 @@ def observed_outlines(session, frames) -> tuple[torch.Tensor, np.ndarray]:
     bgs = []
     for c in range(C):
         bg = session.background(c)
-        bgs.append(None if bg is None else BackgroundModel.from_images(torch.from_numpy(bg)))
+        bgs.append(None if bg is None else BackgroundModel.from_images(torch.from_numpy(bg),
+                                                                      known=session.background_known(c)))
     for i, k in enumerate(frames):
         for c in range(C):
             if session.has_masks:
@@ -161,7 +162,8 @@ def _searched_start(session, model, cameras, root) -> torch.Tensor:
             sils.append(torch.as_tensor(session.mask(c, 0)) > 0.5)
             continue
         bg = BackgroundModel.from_images(torch.from_numpy(session.background(c)).float(),
-                                         k_sigma=cfg.evidence.k_sigma, margin=cfg.evidence.margin)
+                                         k_sigma=cfg.evidence.k_sigma, margin=cfg.evidence.margin,
+                                         known=session.background_known(c))
         sils.append(subtract_background(torch.from_numpy(session.frame(c, 0)).float(), bg)[1])
     q, _ = find_start(model, cameras, root, sils, cfg.search, None, mode="search")
     return q.to(torch.float64)

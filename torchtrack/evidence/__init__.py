@@ -39,6 +39,7 @@ from torchtrack.evidence.curve import (
 from torchtrack.evidence.silhouette import (
     BackgroundModel,
     clip_roi,
+    dilate_box,
     estimate_noise_sigma,
     pad_roi,
     roi_from_mask,
@@ -219,6 +220,11 @@ def extract_evidence(
     px, py = polys[:, 0], polys[:, 1]
     on_border = (px < x0 - 0.25) | (px > x1 - 0.75) | (py < y0 - 0.25) | (py > y1 - 0.75)
     wts_all = torch.where(on_border, torch.zeros_like(wts_all), wts_all)
+    if background_model.known is not None:  # nor where the silhouette meets pixels of unknown background
+        unknown = dilate_box(~background_model.known.to(dev), 2)
+        iu = px.round().long().clamp(0, w - 1)
+        iv = py.round().long().clamp(0, h - 1)
+        wts_all = torch.where(unknown[iv, iu], torch.zeros_like(wts_all), wts_all)
     sizes = [poly.shape[0] for poly, _ in contours]
     out_z, out_t, out_w, out_id, curves, hole_flags = [], [], [], [], [], []
     for (_, hole), refined, wts in zip(contours, refined_all.split(sizes), wts_all.split(sizes)):

@@ -117,12 +117,16 @@ class BackgroundModel:
         sigma: ``()`` per-pixel noise standard deviation of a frame.
         k_sigma: multiple of the difference noise used as threshold (default 4).
         margin: constant added to the threshold, in image units (default 0.02).
+        known: ``(H, W)`` bool, the pixels whose background is known (None: all). An unknown pixel
+            (where a plate estimated from the frames, :mod:`torchtrack.evidence.plate`, has no
+            value) is never foreground.
     """
 
     background: torch.Tensor
     sigma: torch.Tensor
     k_sigma: float = 4.0
     margin: float = 0.02
+    known: torch.Tensor | None = None
 
     @property
     def threshold(self) -> float:
@@ -136,7 +140,8 @@ class BackgroundModel:
 
     @classmethod
     def from_images(
-        cls, backgrounds: torch.Tensor, k_sigma: float = 4.0, margin: float = 0.02, sigma: float | None = None
+        cls, backgrounds: torch.Tensor, k_sigma: float = 4.0, margin: float = 0.02, sigma: float | None = None,
+        known: torch.Tensor | None = None,
     ) -> BackgroundModel:
         """Build the model from one or several background images of the empty scene.
 
@@ -148,6 +153,7 @@ class BackgroundModel:
             k_sigma: see the class docstring.
             margin: see the class docstring.
             sigma: force the noise level instead of estimating it.
+            known: ``(H, W)`` bool, the pixels whose background is known (default: all).
 
         Returns:
             the background model.
@@ -172,7 +178,13 @@ class BackgroundModel:
                 raise ConfigError(None, f"sigma must be >= 0, got {sigma}")
             est = torch.as_tensor(float(sigma), dtype=bg.dtype, device=bg.device)
         s = est
-        return cls(background=bg, sigma=s.detach(), k_sigma=float(k_sigma), margin=float(margin))
+        if known is not None:
+            known = torch.as_tensor(known, dtype=torch.bool, device=bg.device)
+            if known.shape != bg.shape[-2:]:
+                raise ConfigError(None, f"known mask {tuple(known.shape)} does not match the background "
+                                        f"{tuple(bg.shape)}")
+            known = None if bool(known.all()) else known
+        return cls(background=bg, sigma=s.detach(), k_sigma=float(k_sigma), margin=float(margin), known=known)
 
 
 def clip_roi(roi: Roi | None, width: int, height: int) -> Roi:
@@ -355,6 +367,8 @@ def subtract_background(
         torch.amax(ad, dim=0, out=d)
     else:
         d.copy_(ad[0])
+    if model.known is not None:  # no silhouette where the background is unknown
+        d.masked_fill_(~model.known[y0:y1, x0:x1].to(d.device), 0.0)
     m = torch.from_numpy(d.detach().cpu().numpy() > model.threshold).to(x.device)  # faster than torch on the CPU
     if clean:
         m = open_close3(m)

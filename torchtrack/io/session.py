@@ -283,6 +283,21 @@ class Session:
         path = self._backgrounds[i]
         return None if path is None else read_png(path, size=self._sources[i].size)
 
+    def background_known(self, cam: int | str) -> np.ndarray | None:
+        """The pixels of the camera's background that are known, bool ``(H, W)``, or ``None`` when all
+        are: ``background/<cam>.known.png`` beside a plate estimated from the frames
+        (``torchtrack background``), white where known.
+
+        Raises:
+            FrameError: the file is unreadable or of the wrong size.
+        """
+        i = self.camera_index(cam)
+        path = self._backgrounds[i]
+        if path is None:
+            return None
+        known = path.with_name(f"{self.camera_names[i]}.known.png")
+        return read_mask_png(known, size=self._sources[i].size) if known.exists() else None
+
     def mask(self, cam: int | str, k: int) -> np.ndarray | None:
         """Precomputed silhouette of frame ``k``: bool ``(H, W)``, or ``None`` when the session has no masks.
 
@@ -389,12 +404,15 @@ def _joint_list(names: Sequence[str], limit: int = 12) -> str:
 # ----------------------------------------------------------------------------------------
 # opening
 # ----------------------------------------------------------------------------------------
-def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False) -> Session:
+def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False,
+                 require_background: bool = True) -> Session:
     """Open and validate a session folder.
 
     Args:
         path: the session folder.
         allow_outside_meshes: accept a URDF and meshes outside the session folder.
+        require_background: refuse a session with neither ``background/`` nor ``masks/`` (False: open
+            it, its backgrounds ``None``, to estimate them from its frames, ``torchtrack background``).
 
     Returns:
         The session, frames not yet decoded.
@@ -538,9 +556,10 @@ def open_session(path: str | os.PathLike, *, allow_outside_meshes: bool = False)
             confined(bg, real_root, SessionError)
             _check_size(bg, size, cam)
             backgrounds.append(bg)
-        elif not has_masks:
+        elif not has_masks and require_background:
             raise SessionError(
-                bg, f"missing background image of camera {cam!r} (required when there is no masks/)"
+                bg, f"missing background image of camera {cam!r} (required when there is no masks/; "
+                f"without an empty plate, estimate one from the frames: torchtrack background SESSION)"
             )
         else:
             backgrounds.append(None)

@@ -77,7 +77,8 @@ class OverlayRenderer:
         cams = s.cameras.subset(idx).to(dtype=self.dtype)
         root = torch.as_tensor(s.root_pose(), dtype=self.dtype)
         backgrounds = [[None if s.has_masks else torch.from_numpy(s.background(c)) for c in self.camera_names]]
-        self.tracker = Tracker(self.model, cams, cfg, s.fps, root, backgrounds)
+        known = [[None if s.has_masks else s.background_known(c) for c in self.camera_names]]
+        self.tracker = Tracker(self.model, cams, cfg, s.fps, root, backgrounds, known=known)
         self._check_selection()
 
     def _check_selection(self) -> None:

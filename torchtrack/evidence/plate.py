@@ -1,0 +1,139 @@
+"""A background plate estimated from the session's own frames, where nobody filmed the empty scene.
+
+:func:`estimate_plate` takes frames sampled over the session (and, optionally, still images of the
+same view with the subject elsewhere, such as the pictures taken for the extrinsic calibration) and
+returns a background image with a mask of the pixels it knows:
+
+1. **Temporal median.** Each pixel's median over the frames is its background wherever the subject
+   covers it in fewer than half of them. Other people or objects that stand still are background.
+2. **Known pixels.** A pixel is known when at least ``min_agree`` of the frames agree with its median
+   (within the threshold of :class:`~torchtrack.evidence.silhouette.BackgroundModel`, ``k_sigma``
+   times the difference noise plus ``margin``). Where the view keeps changing (a screen, a moving
+   crowd), no value is the background, and the pixel is unknown.
+3. **Ghosts.** Where the subject stands in more than half of the frames (a torso that stays on a
+   force plate), the median is the subject, consistent over time, and nothing in the frames tells
+   it from a background. A still shows that place empty. A region where a still (its exposure
+   matched to the frames) disagrees with the median and which touches the pixels where the frames
+   moved (the subject's moving limbs join its body) is a ghost, filled from the still. A region
+   where a still disagrees away from all motion is the still's own content (the subject standing
+   elsewhere in it, drawings on it), and the median stays. Without a still a ghost cannot be found:
+   its pixels stay in the background, and the part of the subject standing there is invisible to
+   the silhouettes. Where the subject passes so often that no value holds most frames, a still's
+   value is taken when more frames show it than any other.
+
+Unknown pixels make no silhouette (:class:`~torchtrack.evidence.silhouette.BackgroundModel`'s
+``known``), and no outline point is taken next to them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["PlateEstimate", "estimate_plate"]
+
+
+@dataclass(frozen=True)
+class PlateEstimate:
+    """A background estimated from frames.
+
+    Attributes:
+        background: (H, W) float32 in [0, 1].
+        known: (H, W) bool, the pixels whose background is known.
+        agree: (H, W) float32, the fraction of the frames that agree with ``background``.
+        ghost: (H, W) bool, the pixels filled from a still (the subject covered them in most frames).
+        sigma: the frames' noise standard deviation, image units.
+    """
+
+    background: np.ndarray
+    known: np.ndarray
+    agree: np.ndarray
+    ghost: np.ndarray
+    sigma: float
+
+
+def _noise_sigma(frames: np.ndarray, median: np.ndarray) -> float:
+    """The frames' noise from their deviation to the median, robustly (MAD), where they agree."""
+    dev = np.abs(frames - median[None])
+    small = dev[dev < np.quantile(dev, 0.5) * 4 + 1e-6]
+    return float(1.4826 * np.median(small)) if small.size else 0.0
+
+
+def _match_exposure(still: np.ndarray, median: np.ndarray) -> np.ndarray:
+    """The still with the gain and offset that best match it to the median where the two agree (the
+    half of the pixels that differ least, twice): a still taken at another time, under other light."""
+    a, b = 1.0, 0.0
+    for _ in range(2):
+        r = np.abs(a * still + b - median)
+        sel = r <= np.median(r)
+        x, y = still[sel].astype(np.float64), median[sel].astype(np.float64)
+        var = x.var()
+        if var < 1e-8:
+            break
+        a = float(((x - x.mean()) * (y - y.mean())).mean() / var)
+        b = float(y.mean() - a * x.mean())
+    return np.clip(a * still + b, 0.0, 1.0).astype(np.float32)
+
+
+def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_sigma: float = 4.0,
+                   margin: float = 0.02, min_agree: float = 0.5, motion_reach_px: int = 6,
+                   min_region_px: int = 50, max_ghost_fraction: float = 0.25,
+                   min_still_agree: float = 0.1) -> PlateEstimate:
+    """Estimate one camera's background from its frames (and stills), with the pixels it knows.
+
+    Args:
+        frames: (N, H, W) frames in [0, 1], sampled over the session (N >= 3; the more the subject
+            moves between them, the better).
+        stills: (H, W) images of the same view with the subject elsewhere or absent.
+        k_sigma, margin: the foreground threshold, as :class:`~torchtrack.evidence.silhouette.BackgroundModel`'s.
+        min_agree: the fraction of frames that must agree with a pixel's median for it to be known.
+        motion_reach_px: a still's disagreement within this many pixels of the frames' motion is a ghost.
+        min_region_px: smaller disagreement regions are noise, left as they are.
+        max_ghost_fraction: larger ones are a change of the scene, not a subject, and left too.
+        min_still_agree: a still's value replaces a pixel's when more frames agree with it than with
+            the current value, and at least this fraction (the subject covers it in most frames).
+
+    Returns:
+        The :class:`PlateEstimate`.
+    """
+    from scipy import ndimage
+
+    f = np.asarray(frames, dtype=np.float32)
+    if f.ndim != 3 or f.shape[0] < 3:
+        raise ValueError(f"frames must be (N >= 3, H, W), got shape {f.shape}")
+    median = np.median(f, axis=0).astype(np.float32)
+    sigma = _noise_sigma(f, median)
+    tol = k_sigma * math.sqrt(2.0) * sigma + margin
+    agree_each = np.abs(f - median[None]) <= tol
+    agree = agree_each.mean(0).astype(np.float32)
+    background, ghost = median.copy(), np.zeros(median.shape, dtype=bool)
+    seen = np.zeros(median.shape, dtype=bool)  # pixels whose value a still gives and some frames show
+    # where something moved in some frame: the subject's path (and the ghost's neighbours)
+    moved = ndimage.binary_opening(~agree_each, structure=np.ones((1, 3, 3), bool)).any(0)
+    near_motion = ndimage.binary_dilation(moved, iterations=max(1, motion_reach_px))
+    for still in stills:
+        s = np.asarray(still, dtype=np.float32)
+        if s.shape != median.shape:
+            raise ValueError(f"a still of shape {s.shape} does not match the frames' {median.shape}")
+        s = _match_exposure(s, median)
+        differs = ndimage.binary_opening(np.abs(s - median) > tol, structure=np.ones((3, 3), bool))
+        labels, n = ndimage.label(differs)
+        if n == 0:
+            continue
+        sizes = np.bincount(labels.ravel(), minlength=n + 1)
+        touches = np.bincount(labels[near_motion].ravel(), minlength=n + 1) > 0
+        take = (sizes >= min_region_px) & touches & (sizes <= max_ghost_fraction * median.size)
+        take[0] = False
+        fill = take[labels] & ~ghost
+        background[fill] = s[fill]
+        ghost |= fill
+        # where the subject passes often, no value holds most frames; the still's holds those it is absent from
+        agree_s = (np.abs(f - s[None]) <= tol).mean(0).astype(np.float32)
+        better = ~ghost & (agree_s > agree) & (agree_s >= min_still_agree)
+        background[better], agree[better] = s[better], agree_s[better]
+        seen |= better
+    known = (agree >= min_agree) | ghost | seen
+    return PlateEstimate(background, known, agree, ghost, sigma)
