@@ -14,8 +14,9 @@ returns a background image with a mask of the pixels it knows:
    force plate), the median is the subject, consistent over time, and nothing in the frames tells
    it from a background. A still shows that place empty. A region where a still (its exposure
    matched to the frames) disagrees with the median and which touches the pixels where the frames
-   moved (the subject's moving limbs join its body) is a ghost, filled from the still. A region
-   where a still disagrees away from all motion is the still's own content (the subject standing
+   moved (the subject's moving limbs join its body), with a fifth of it at least in the subject's
+   workspace (the convex hull of its motion), is a ghost, filled from the still. A region where a still disagrees
+   away from all motion is the still's own content (the subject standing
    elsewhere in it, drawings on it), and the median stays. Without a still a ghost cannot be found:
    its pixels stay in the background, and the part of the subject standing there is invisible to
    the silhouettes. Where the subject passes so often that no value holds most frames, a still's
@@ -62,6 +63,27 @@ def _noise_sigma(frames: np.ndarray, median: np.ndarray) -> float:
     return float(1.4826 * np.median(small)) if small.size else 0.0
 
 
+def _convex_hull_mask(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels inside the convex hull of the True pixels of ``mask`` (none: all False)."""
+    from PIL import Image, ImageDraw
+    from scipy.spatial import ConvexHull, QhullError
+
+    ys, xs = np.nonzero(mask)
+    out = np.zeros(mask.shape, dtype=bool)
+    if len(xs) < 3:
+        out[ys, xs] = True
+        return out
+    pts = np.stack([xs, ys], 1).astype(np.float64)
+    try:
+        hull = pts[ConvexHull(pts).vertices]
+    except QhullError:  # collinear: the pixels themselves
+        out[ys, xs] = True
+        return out
+    im = Image.new("1", (mask.shape[1], mask.shape[0]), 0)
+    ImageDraw.Draw(im).polygon([tuple(p) for p in hull], fill=1, outline=1)
+    return np.asarray(im, dtype=bool) | mask
+
+
 def _match_exposure(still: np.ndarray, median: np.ndarray) -> np.ndarray:
     """The still with the gain and offset that best match it to the median where the two agree (the
     half of the pixels that differ least, twice): a still taken at another time, under other light."""
@@ -81,7 +103,7 @@ def _match_exposure(still: np.ndarray, median: np.ndarray) -> np.ndarray:
 def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_sigma: float = 4.0,
                    margin: float = 0.02, min_agree: float = 0.5, motion_reach_px: int = 6,
                    min_region_px: int = 50, max_ghost_fraction: float = 0.25,
-                   min_still_agree: float = 0.1) -> PlateEstimate:
+                   min_still_agree: float = 0.1, min_motion: float = 0.1) -> PlateEstimate:
     """Estimate one camera's background from its frames (and stills), with the pixels it knows.
 
     Args:
@@ -91,6 +113,7 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
         k_sigma, margin: the foreground threshold, as :class:`~torchtrack.evidence.silhouette.BackgroundModel`'s.
         min_agree: the fraction of frames that must agree with a pixel's median for it to be known.
         motion_reach_px: a still's disagreement within this many pixels of the frames' motion is a ghost.
+        min_motion: a pixel moved when at least this fraction of the frames disagree with its median.
         min_region_px: smaller disagreement regions are noise, left as they are.
         max_ghost_fraction: larger ones are a change of the scene, not a subject, and left too.
         min_still_agree: a still's value replaces a pixel's when more frames agree with it than with
@@ -111,9 +134,14 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
     agree = agree_each.mean(0).astype(np.float32)
     background, ghost = median.copy(), np.zeros(median.shape, dtype=bool)
     seen = np.zeros(median.shape, dtype=bool)  # pixels whose value a still gives and some frames show
-    # where something moved in some frame: the subject's path (and the ghost's neighbours)
-    moved = ndimage.binary_opening(~agree_each, structure=np.ones((1, 3, 3), bool)).any(0)
+    # where something moved in a good share of the frames: the subject's path (and the ghost's neighbours),
+    # not the flicker of compression or of a lamp in a frame or two
+    moving = ndimage.binary_opening(~agree_each, structure=np.ones((1, 3, 3), bool)).mean(0)
+    moved = ndimage.binary_opening(moving >= min_motion, structure=np.ones((3, 3), bool))
     near_motion = ndimage.binary_dilation(moved, iterations=max(1, motion_reach_px))
+    # the subject's workspace, the convex hull of its motion: a ghost (the body inside its moving limbs)
+    # lies in it, a still's own subject standing elsewhere does not
+    workspace = _convex_hull_mask(near_motion)
     for still in stills:
         s = np.asarray(still, dtype=np.float32)
         if s.shape != median.shape:
@@ -125,7 +153,8 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
             continue
         sizes = np.bincount(labels.ravel(), minlength=n + 1)
         touches = np.bincount(labels[near_motion].ravel(), minlength=n + 1) > 0
-        take = (sizes >= min_region_px) & touches & (sizes <= max_ghost_fraction * median.size)
+        inside = np.bincount(labels[workspace].ravel(), minlength=n + 1) / np.maximum(sizes, 1)  # share in it
+        take = (sizes >= min_region_px) & touches & (inside >= 0.2) & (sizes <= max_ghost_fraction * median.size)
         take[0] = False
         fill = take[labels] & ~ghost
         background[fill] = s[fill]
