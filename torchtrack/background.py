@@ -8,8 +8,10 @@ silhouette and no outline point elsewhere) and ``background/estimate.json`` (per
 and still-filled fractions, the noise, the frames used). Look at the PNGs before tracking.
 
 A still belongs to the camera whose name begins its file name (``cam01_ext.png`` is ``cam01``'s);
-``--stills`` takes files or folders. The estimate is written only when every camera succeeded, each
-file atomically; an existing ``background/`` is replaced only with ``--overwrite``.
+``--stills`` takes files or folders. A still of the camera's height whose width is off by less than
+1 % (taken at the calibrated width of a video resampled horizontally) is resampled to the video's.
+The estimate is written only when every camera succeeded, each file atomically; an existing
+``background/`` is replaced only with ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -61,8 +63,12 @@ def _read_still(path: Path, size: tuple[int, int]) -> np.ndarray:
             a = np.asarray(im.convert("RGB"))
     except (OSError, UnidentifiedImageError) as e:
         raise TorchtrackError(path, f"cannot read the still: {e}") from None
-    if (a.shape[1], a.shape[0]) != tuple(size):
-        raise TorchtrackError(path, f"the still is {a.shape[1]}x{a.shape[0]}, the camera's images {size[0]}x{size[1]}")
+    w, h = a.shape[1], a.shape[0]
+    if (w, h) != tuple(size):
+        if h != size[1] or abs(w - size[0]) >= 0.01 * size[0]:
+            raise TorchtrackError(path, f"the still is {w}x{h}, the camera's images {size[0]}x{size[1]}")
+        # the width of the calibrated camera, of a video resampled horizontally (torchtrack import): resample
+        a = np.asarray(Image.fromarray(a).resize((size[0], size[1]), Image.BILINEAR))
     return to_luminance(a, max_value=255)
 
 

@@ -149,6 +149,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+_COMMAND_MODULES = {"import": "torchtrack.importer"}  # commands whose module is not torchtrack.<name>
+
 _CONFIG_HELP = "TOML config, or a shipped config by name (default, fast); defaults when omitted"
 
 
@@ -239,8 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
         ("sweep", "run a config sweep over sessions and rank the settings"),
         ("acquire", "estimate the subject's model from a session's images (the modelling phase)"),
         ("background", "estimate a session's background plate from its frames (no empty plate filmed)"),
+        ("import", "write a session from filmed videos, another tool's calibration and a model"),
     ):
-        mod = importlib.import_module(f"torchtrack.{name}")  # light modules: heavy imports are deferred
+        mod = importlib.import_module(_COMMAND_MODULES.get(name, f"torchtrack.{name}"))  # heavy imports deferred
         p = sub.add_parser(name, help=text)
         mod.add_arguments(p)
         p.set_defaults(func=mod.run_from_args)
