@@ -162,22 +162,18 @@ def _opencv_matrix(rows, cols, data, where: str, path: Path) -> np.ndarray:
 def _read_opencv_yaml(path: Path, text: str) -> dict:
     import yaml
 
-    class Loader(yaml.SafeLoader):
-        pass
-
-    def matrix(loader, node):
-        m = loader.construct_mapping(node, deep=True)
-        return _opencv_matrix(m.get("rows"), m.get("cols"), m.get("data"), "YAML", path)
-
-    Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", matrix)
-    body = "\n".join(line for line in text.splitlines() if not line.startswith("%YAML"))  # OpenCV's "%YAML:1.0"
+    # OpenCV's "%YAML:1.0" directive and "!!opencv-matrix" tag are not YAML 1.1: drop both, read the
+    # document with the safe loader, and turn every mapping of rows, cols and data into its matrix
+    body = "\n".join(line for line in text.splitlines() if not line.startswith("%YAML"))
+    body = re.sub(r"!!opencv-matrix", "", body)
     try:
-        doc = yaml.load(body, Loader=Loader)  # noqa: S506 - a SafeLoader with one constructor added
+        doc = yaml.safe_load(body)
     except yaml.YAMLError as e:
         raise CalibrationError(path, f"not an OpenCV YAML file: {str(e).splitlines()[0]}") from None
     if not isinstance(doc, dict):
         raise CalibrationError(path, "not an OpenCV YAML file: no top-level mapping")
-    return doc
+    return {k: _opencv_matrix(v["rows"], v["cols"], v["data"], f"'{k}'", path)
+            if isinstance(v, dict) and {"rows", "cols", "data"} <= set(v) else v for k, v in doc.items()}
 
 
 def _read_opencv_xml(path: Path, text: str) -> dict:
