@@ -139,3 +139,32 @@ def test_a_wrong_hypothesis_loses_its_weight(session):
     j = model.joint_names.index("l_shoulder_abd")
     q = reports[-1].q[:, j].double().numpy()
     assert abs(q[1] - truth[2, j]) < 0.05
+
+
+def test_a_subset_is_the_tracker_built_for_its_rows(session):
+    """Tracker.subset against the obvious reference, a tracker built for those rows: every per-row
+    tensor, the measurement's settings and the evidence groups agree (a per-row setting the subset
+    forgot would differ here)."""
+    from torchtrack.io import open_session
+    from torchtrack.tracker import Tracker
+
+    sess = open_session(session)
+    model = sess.load_model(node_budget=QUIET.model.node_budget)
+    bg = [[torch.from_numpy(sess.background(c)) for c in sess.cameras.names]]
+    root = torch.as_tensor(sess.root_pose(), dtype=torch.float32)
+    configs = [QUIET, QUIET.replace(filter={"acc_std": 20.0, "gate_chi2": 9.0, "huber": 2.0}),
+               QUIET.replace(filter={"damping": 3.0, "search_damping": 0.3}, matching={"eps_scale": 0.7})]
+    full = Tracker(model, sess.cameras, configs, sess.fps, root, bg, sources=[0, 0, 0])
+    sub = full.subset([2, 0])
+    alone = Tracker(model, sess.cameras, [configs[2], configs[0]], sess.fps, root, bg, sources=[0, 0])
+    for name, value in vars(alone).items():
+        if torch.is_tensor(value) and value.dim() > 0 and value.shape[0] == 2:
+            assert torch.equal(getattr(sub, name), value), name
+    for f in ("meas_var", "eps_scale", "max_distance_px", "sources"):
+        a, b = getattr(sub.setup, f), getattr(alone.setup, f)
+        assert (torch.equal(a, b) if torch.is_tensor(a) else a == b), f
+    assert sub.lost_support == alone.lost_support and sub.configs == alone.configs
+    assert [g[2] for g in sub.images.groups] == [g[2] for g in alone.images.groups]
+    assert full.subset([2, 0]) is sub  # built once
+    full.close()
+    alone.close()

@@ -63,9 +63,11 @@ def _read_still(path: Path, size: tuple[int, int]) -> np.ndarray:
             a = np.asarray(im.convert("RGB"))
     except (OSError, UnidentifiedImageError) as e:
         raise TorchtrackError(path, f"cannot read the still: {e}") from None
+    from torchtrack.importer import MAX_RESAMPLE
+
     w, h = a.shape[1], a.shape[0]
     if (w, h) != tuple(size):
-        if h != size[1] or abs(w - size[0]) >= 0.01 * size[0]:
+        if h != size[1] or abs(w - size[0]) >= MAX_RESAMPLE * size[0]:
             raise TorchtrackError(path, f"the still is {w}x{h}, the camera's images {size[0]}x{size[1]}")
         # the width of the calibrated camera, of a video resampled horizontally (torchtrack import): resample
         a = np.asarray(Image.fromarray(a).resize((size[0], size[1]), Image.BILINEAR))

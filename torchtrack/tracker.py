@@ -74,6 +74,10 @@ PER_BATCH_SETTINGS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: the tracker's attributes that hold one row per batch element (:meth:`Tracker.subset` takes their rows)
+_PER_ROW_TENSORS = ("Phi", "Qd", "gate_chi2", "lost_nis", "huber", "offset_var", "search_damping")
+
+
 def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
     """The settings a batch shares: ``configs[0]``, after checking that the configs differ only in
     :data:`PER_BATCH_SETTINGS`.
@@ -365,7 +369,7 @@ class Tracker:
         sub.__dict__.pop("_subsets", None)
         sub.sources, sub.configs = [self.sources[r] for r in rows], [self.configs[r] for r in rows]
         sub.config = shared_config(sub.configs)
-        for name in ("Phi", "Qd", "gate_chi2", "lost_nis", "huber", "offset_var", "search_damping"):
+        for name in _PER_ROW_TENSORS:
             setattr(sub, name, getattr(self, name).index_select(0, idx))
         sub.lost_support = [self.lost_support[r] for r in rows]
         if self.root.dim() == 3:
@@ -376,7 +380,8 @@ class Tracker:
             sub.selector = copy.copy(self.selector)
             sub.selector.root = sub.root
         position = {r: i for i, r in enumerate(rows)}
-        groups = [(src, ev, [position[b] for b in members if b in position]) for src, ev, members in self.images.groups]
+        groups = [(src, ev, sorted(position[b] for b in members if b in position))
+                  for src, ev, members in self.images.groups]
         sub.images = self.images.regroup([g for g in groups if g[2]])
         sub.setup = dataclasses.replace(
             self.setup, synthesize=sub._synthesize, meas_var=self.setup.meas_var.index_select(0, idx),
