@@ -127,7 +127,7 @@ def _row(case: str, method: str, session: Path, out: Path, info: dict) -> dict:
         "tip_mean_mm": float(np.mean([t.mean_mm for t in tips])),
         "tip_max_mm": float(max(t.max_mm for t in tips)),
         "r_tip_mean_mm": tips[0].mean_mm,
-        "joint_mean_deg": float(np.mean([j.mean_deg for j in ev.joints])),
+        "joint_mean_deg": float(np.mean([j.mean_deg for j in ev.joints if j.unit == "deg"])),
         "joint_max_deg": float(max(j.max_deg for j in ev.joints)),
         "lost": info["frame_counts"]["lost"],
         "ms_per_frame": 1e3 * info["timings"]["tracking_s"] / n,

@@ -600,6 +600,253 @@ def validate(mesh: trimesh.Trimesh, name: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------
+# The full body: a free root, a lumbar joint, legs and feet
+# ----------------------------------------------------------------------------------------
+
+HIP = (0.0, 0.085, 0.0)  # left hip joint centre in the pelvis frame (right: y -> -y)
+LUMBAR_Z = 0.10  # lumbar joint above the pelvis origin (the mid-point of the hip centres)
+THIGH_LENGTH = 0.43  # hip -> knee
+THIGH_RADII = (0.078, 0.050)  # hip, knee
+SHANK_LENGTH = 0.42  # knee -> ankle
+ANKLE_HEIGHT = 0.075  # ankle joint centre above the sole
+FOOT_EXTENT = (-0.055, 0.205)  # heel and toe tip along the foot's x axis (ankle at 0)
+HIP_HEIGHT = ANKLE_HEIGHT + SHANK_LENGTH + THIGH_LENGTH  # pelvis origin above the floor at q = 0
+ROOT_RANGE_M = 5.0  # horizontal travel of the pelvis either way from the floor origin
+
+#: Limits of the full body's anatomical joints (radians): normal ranges of motion of adults as
+#: published by the American Academy of Orthopaedic Surgeons (Joint Motion: Method of Measuring
+#: and Recording, 1965), rounded; the shoulder and neck are those of the upper body. The root's
+#: limits are not anatomical: they keep the Euler chain away from its singularity (see README).
+FULL_LIMITS = {
+    "pelvis_tx": (-ROOT_RANGE_M, ROOT_RANGE_M),
+    "pelvis_ty": (-ROOT_RANGE_M, ROOT_RANGE_M),
+    "pelvis_tz": (-0.9, 0.5),
+    "pelvis_tilt": (-1.2, 1.2),
+    "pelvis_list": (-0.8, 0.8),
+    "lumbar_flex": (-0.44, 1.4),  # extension 25 deg, flexion 80 deg (thoracolumbar)
+    "lumbar_lat": (-0.61, 0.61),  # lateral bend 35 deg
+    "lumbar_rot": (-0.79, 0.79),  # rotation 45 deg
+    "pronation": (-1.4, 1.4),  # supination 80 deg, pronation 80 deg
+    "hip_flex": (-0.52, 2.09),  # extension 30 deg, flexion 120 deg
+    "hip_abd": (-0.52, 0.79),  # adduction 30 deg, abduction 45 deg
+    "hip_rot": (-0.79, 0.79),  # external / internal rotation 45 deg
+    "knee": (0.0, 2.36),  # flexion 135 deg
+    "ankle": (-0.87, 0.35),  # plantar flexion 50 deg, dorsiflexion 20 deg
+}
+
+
+def make_pelvis() -> trimesh.Trimesh:
+    """Pelvis (link ``pelvis``, origin at the mid-point of the hip centres): from the crotch to
+    above the iliac crests, where the trunk's rounded lower end overlaps it."""
+    # fmt: off
+    z = [-0.105, -0.09, -0.06, -0.02, 0.02, 0.06, 0.10, 0.14, 0.165]
+    a = [0.040, 0.072, 0.094, 0.105, 0.104, 0.098, 0.093, 0.088, 0.062]
+    b = [0.070, 0.118, 0.148, 0.160, 0.158, 0.150, 0.140, 0.132, 0.094]
+    n = [2.2, 2.3, 2.5, 2.6, 2.6, 2.6, 2.5, 2.5, 2.3]
+    # fmt: on
+    rows = resample_profile(z, {"a": a, "b": b, "n": n}, 24)
+    return loft_sections(rows, 40, start_apex=[0.0, 0.0, z[0] - 0.004], end_apex=[0.0, 0.0, z[-1] + 0.006])
+
+
+def make_trunk() -> trimesh.Trimesh:
+    """Trunk of the full body (link ``torso``, origin at the lumbar joint): the upper body's
+    torso above the waist, closed below by a rounded end inside the pelvis, so that bending
+    the lumbar joint never opens a gap."""
+    # fmt: off
+    z = [0.06, 0.12, 0.20, 0.28, 0.36, 0.42, 0.46, 0.49, 0.515, 0.535, 0.548]
+    a = [0.098, 0.091, 0.094, 0.104, 0.110, 0.108, 0.100, 0.088, 0.070, 0.052, 0.030]
+    b = [0.150, 0.137, 0.140, 0.151, 0.163, 0.170, 0.172, 0.160, 0.125, 0.087, 0.050]
+    n = [2.6, 2.5, 2.6, 2.7, 2.8, 2.8, 2.7, 2.6, 2.4, 2.2, 2.0]
+    # fmt: on
+    z = [v - LUMBAR_Z for v in z]
+    rows = dome(z[0], a[0], b[0], 0.05, -1, 8, n=n[0])[::-1][:-1]
+    rows += resample_profile(z, {"a": a, "b": b, "n": n}, 28)
+    return loft_sections(rows, 40, start_apex=[0.0, 0.0, z[0] - 0.05], end_apex=[0.0, 0.0, z[-1] + 0.004])
+
+
+def make_thigh() -> trimesh.Trimesh:
+    """Right thigh (link ``r_thigh``): hip ball, a shaft tapering to the knee, knee ball; along -z."""
+    r0, r1 = THIGH_RADII
+    length = THIGH_LENGTH
+    rows = dome(0.0, r0, r0, r0, +1, 8)[::-1][:-1]
+    for s in np.linspace(0.0, 1.0, 14):
+        r = r0 + (r1 - r0) * (3 * s * s - 2 * s**3)
+        front = 1.0 + 0.06 * np.sin(np.pi * s) ** 2  # the quadriceps: deeper than wide
+        rows.append({"z": -length * s, "a": r * front, "b": r, "cx": 0.006 * np.sin(np.pi * s)})
+    rows += dome(-length, r1, r1, r1, -1, 8)[1:]
+    return loft_sections(rows[::-1], 32, start_apex=[0.0, 0.0, -length - r1], end_apex=[0.0, 0.0, r0])
+
+
+def make_shank() -> trimesh.Trimesh:
+    """Right shank (link ``r_shank``): knee ball, the calf bulging backwards, the ankle; along -z."""
+    length = SHANK_LENGTH
+    s = [0.0, 0.12, 0.30, 0.55, 0.80, 1.0]
+    r = [0.050, 0.053, 0.057, 0.045, 0.036, 0.034]
+    cx = [0.0, -0.004, -0.010, -0.006, 0.0, 0.0]
+    zs = [-length * v for v in s][::-1]
+    rows = dome(-length, r[-1], r[-1], r[-1], -1, 7)[::-1][:-1]
+    rows += resample_profile(zs, {"a": r[::-1], "b": [0.94 * v for v in r[::-1]], "cx": cx[::-1]}, 16)
+    rows += dome(0.0, r[0], 0.94 * r[0], r[0], +1, 7)[1:]
+    return loft_sections(rows, 32, start_apex=[0.0, 0.0, -length - r[-1]], end_apex=[0.0, 0.0, r[0]])
+
+
+def make_foot() -> tuple[trimesh.Trimesh, np.ndarray, np.ndarray]:
+    """Right foot (link ``r_foot``, origin at the ankle centre), flat sole ``ANKLE_HEIGHT`` below
+    the ankle, heel behind it and toes along +x; and its heel and toe-tip landmarks."""
+    # fmt: off
+    xs = [-0.050, -0.035, -0.010, 0.03, 0.08, 0.12, 0.155, 0.180, 0.195]
+    hh = [0.030, 0.040, 0.046, 0.045, 0.036, 0.026, 0.020, 0.016, 0.012]  # half height
+    hw = [0.030, 0.034, 0.036, 0.039, 0.045, 0.049, 0.047, 0.040, 0.028]  # half width
+    # fmt: on
+    heel_x, toe_x = FOOT_EXTENT
+    # lofted along its own z (the foot's x), then turned: (x, y, z) -> (z, y, -x)
+    cx = [ANKLE_HEIGHT - h for h in hh]
+    rows = resample_profile(xs, {"a": hh, "b": hw, "cx": cx, "n": [2.5] * len(xs)}, 30)
+    heel = np.array([ANKLE_HEIGHT - hh[0], 0.0, heel_x])
+    toe = np.array([ANKLE_HEIGHT - hh[-1], 0.0, toe_x])
+    mesh = loft_sections(rows, 32, start_apex=heel, end_apex=toe)
+    turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    mesh = trimesh.Trimesh(mesh.vertices @ turn.T, mesh.faces, process=False)
+    return mesh, turn @ heel, turn @ toe
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One joint of the full body, with what its positive direction means."""
+
+    name: str
+    kind: str
+    parent: str
+    child: str
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    axis: tuple[float, float, float] | None = None
+    limit: tuple[float, float] | None = None
+    meaning: str = ""
+
+
+def full_body_joints(head_top: np.ndarray, chin: np.ndarray, heel: np.ndarray, toe: np.ndarray) -> list[JointSpec]:
+    """The full body's joints in file (= state) order, landmarks included."""
+    L = FULL_LIMITS
+    j = [
+        JointSpec("pelvis_tx", "prismatic", "floor", "pelvis_tx_link", (0, 0, 0), (1, 0, 0), L["pelvis_tx"],
+                  "forward (world +x)"),
+        JointSpec("pelvis_ty", "prismatic", "pelvis_tx_link", "pelvis_ty_link", (0, 0, 0), (0, 1, 0),
+                  L["pelvis_ty"], "to the left (world +y)"),
+        JointSpec("pelvis_tz", "prismatic", "pelvis_ty_link", "pelvis_tz_link", (0, 0, HIP_HEIGHT), (0, 0, 1),
+                  L["pelvis_tz"], "up (0 = standing height)"),
+        JointSpec("pelvis_yaw", "continuous", "pelvis_tz_link", "pelvis_yaw_link", (0, 0, 0), (0, 0, 1), None,
+                  "turn to the left (about world z)"),
+        JointSpec("pelvis_tilt", "revolute", "pelvis_yaw_link", "pelvis_tilt_link", (0, 0, 0), (0, 1, 0),
+                  L["pelvis_tilt"], "anterior tilt (pitch forward)"),
+        JointSpec("pelvis_list", "revolute", "pelvis_tilt_link", "pelvis", (0, 0, 0), (1, 0, 0),
+                  L["pelvis_list"], "list: the left hip up"),
+        JointSpec("lumbar_flex", "revolute", "pelvis", "lumbar_flex_link", (0, 0, LUMBAR_Z), (0, 1, 0),
+                  L["lumbar_flex"], "bend forward"),
+        JointSpec("lumbar_lat", "revolute", "lumbar_flex_link", "lumbar_lat_link", (0, 0, 0), (1, 0, 0),
+                  L["lumbar_lat"], "bend to the right"),
+        JointSpec("lumbar_rot", "revolute", "lumbar_lat_link", "torso", (0, 0, 0), (0, 0, 1), L["lumbar_rot"],
+                  "turn the chest to the left"),
+        JointSpec("neck_flex", "revolute", "torso", "neck", (0, 0, NECK_BASE_Z - LUMBAR_Z), (0, 1, 0),
+                  LIMITS["neck_flex"], "nod, chin down"),
+        JointSpec("neck_rot", "revolute", "neck", "head", (0, 0, NECK_LENGTH), (0, 0, 1), LIMITS["neck_rot"],
+                  "turn to the left"),
+    ]  # fmt: skip
+    for p, sy in (("r", -1.0), ("l", 1.0)):
+        sh = (SHOULDER[0], sy * SHOULDER[1], SHOULDER[2] - LUMBAR_Z)
+        j += [
+            JointSpec(f"{p}_shoulder_flex", "revolute", "torso", f"{p}_shoulder_flex_link", sh, (0, -1, 0),
+                      LIMITS["shoulder_flex"], "raise the arm forward"),
+            JointSpec(f"{p}_shoulder_abd", "revolute", f"{p}_shoulder_flex_link", f"{p}_shoulder_abd_link",
+                      (0, 0, 0), (sy, 0, 0), LIMITS["shoulder_abd"], "raise the arm sideways"),
+            JointSpec(f"{p}_shoulder_rot", "revolute", f"{p}_shoulder_abd_link", f"{p}_upper_arm", (0, 0, 0),
+                      (0, 0, -sy), LIMITS["shoulder_rot"], "internal rotation"),
+            JointSpec(f"{p}_elbow", "revolute", f"{p}_upper_arm", f"{p}_elbow_link", (0, 0, -UPPER_ARM_LENGTH),
+                      (0, -1, 0), LIMITS["elbow"], "flexion"),
+            JointSpec(f"{p}_pronation", "revolute", f"{p}_elbow_link", f"{p}_forearm", (0, 0, 0), (0, 0, -sy),
+                      L["pronation"], "pronation (the palm turns backwards)"),
+        ]  # fmt: skip
+    for p, sy in (("r", -1.0), ("l", 1.0)):
+        j += [
+            JointSpec(f"{p}_hip_flex", "revolute", "pelvis", f"{p}_hip_flex_link", (HIP[0], sy * HIP[1], HIP[2]),
+                      (0, -1, 0), L["hip_flex"], "flexion (the thigh forward)"),
+            JointSpec(f"{p}_hip_abd", "revolute", f"{p}_hip_flex_link", f"{p}_hip_abd_link", (0, 0, 0),
+                      (sy, 0, 0), L["hip_abd"], "abduction (the thigh sideways, away)"),
+            JointSpec(f"{p}_hip_rot", "revolute", f"{p}_hip_abd_link", f"{p}_thigh", (0, 0, 0), (0, 0, -sy),
+                      L["hip_rot"], "internal rotation (the knee turns inwards)"),
+            JointSpec(f"{p}_knee", "revolute", f"{p}_thigh", f"{p}_shank", (0, 0, -THIGH_LENGTH), (0, 1, 0),
+                      L["knee"], "flexion"),
+            JointSpec(f"{p}_ankle", "revolute", f"{p}_shank", f"{p}_foot", (0, 0, -SHANK_LENGTH), (0, -1, 0),
+                      L["ankle"], "dorsiflexion (the toes up)"),
+        ]  # fmt: skip
+    lm = [JointSpec("head_top_joint", "fixed", "head", "head_top", tuple(head_top)),
+          JointSpec("chin_joint", "fixed", "head", "chin", tuple(chin))]  # fmt: skip
+    for p, sy in (("r", -1.0), ("l", 1.0)):
+        lm += [
+            JointSpec(f"{p}_shoulder_centre_joint", "fixed", "torso", f"{p}_shoulder_centre",
+                      (SHOULDER[0], sy * SHOULDER[1], SHOULDER[2] - LUMBAR_Z)),
+            JointSpec(f"{p}_elbow_centre_joint", "fixed", f"{p}_upper_arm", f"{p}_elbow_centre",
+                      (0, 0, -UPPER_ARM_LENGTH)),
+            JointSpec(f"{p}_wrist_centre_joint", "fixed", f"{p}_forearm", f"{p}_wrist_centre", (0, 0, -FOREARM_LENGTH)),
+            JointSpec(f"{p}_fingertip_joint", "fixed", f"{p}_forearm", f"{p}_fingertip",
+                      (0, 0, -(FOREARM_LENGTH + HAND_LENGTH))),
+            JointSpec(f"{p}_hip_centre_joint", "fixed", "pelvis", f"{p}_hip_centre", (HIP[0], sy * HIP[1], HIP[2])),
+            JointSpec(f"{p}_knee_centre_joint", "fixed", f"{p}_thigh", f"{p}_knee_centre", (0, 0, -THIGH_LENGTH)),
+            JointSpec(f"{p}_ankle_centre_joint", "fixed", f"{p}_shank", f"{p}_ankle_centre", (0, 0, -SHANK_LENGTH)),
+            JointSpec(f"{p}_heel_joint", "fixed", f"{p}_foot", f"{p}_heel", tuple(heel)),
+            JointSpec(f"{p}_toe_joint", "fixed", f"{p}_foot", f"{p}_toe", tuple(toe)),
+        ]  # fmt: skip
+    return j + lm
+
+
+#: Links of the full body that carry a mesh: link -> (mesh file, title).
+FULL_MESHES = {
+    "pelvis": ("pelvis.obj", "pelvis (root part)"),
+    "torso": ("torso.obj", "trunk above the lumbar joint"),
+    "neck": ("neck.obj", "neck"),
+    "head": ("head.obj", "head"),
+    "r_upper_arm": ("r_upper_arm.obj", "right upper arm"),
+    "r_forearm": ("r_forearm.obj", "right forearm, wrist and hand"),
+    "l_upper_arm": ("l_upper_arm.obj", "left upper arm"),
+    "l_forearm": ("l_forearm.obj", "left forearm, wrist and hand"),
+    "r_thigh": ("r_thigh.obj", "right thigh"),
+    "r_shank": ("r_shank.obj", "right shank"),
+    "r_foot": ("r_foot.obj", "right foot"),
+    "l_thigh": ("l_thigh.obj", "left thigh"),
+    "l_shank": ("l_shank.obj", "left shank"),
+    "l_foot": ("l_foot.obj", "left foot"),
+}
+
+
+def head_top_point() -> np.ndarray:
+    """The top of the skull in the head frame."""
+    c = np.array(HEAD_CENTRE)
+    return c + [0.0, 0.0, head_radius(np.zeros(1), np.full(1, np.pi / 2))[0]]
+
+
+def build_full_body(head, chin, upper, forearm) -> tuple[dict[str, tuple[trimesh.Trimesh, str]], str, list[JointSpec]]:
+    """The full body's meshes ``{relative path: (mesh, title)}``, its URDF text and its joints."""
+    thigh, shank = make_thigh(), make_shank()
+    foot, heel, toe = make_foot()
+    right = {"pelvis": make_pelvis(), "torso": make_trunk(), "neck": make_neck(), "head": head,
+             "r_upper_arm": upper, "r_forearm": forearm, "r_thigh": thigh, "r_shank": shank, "r_foot": foot}
+    for name in ("upper_arm", "forearm", "thigh", "shank", "foot"):
+        right[f"l_{name}"] = mirror_y(right[f"r_{name}"])
+    meshes = {f"full_body/meshes/{f}": (right[lk], title) for lk, (f, title) in FULL_MESHES.items()}
+    joints = full_body_joints(head_top_point(), chin, heel, toe)
+    u = Urdf("full_body")
+    u.link("floor", comment="root: the floor origin; the free pelvis hangs from it by six joints")
+    made = {"floor"}
+    for spec in joints:
+        u.joint(spec.name, spec.kind, spec.parent, spec.child, spec.xyz, spec.axis, spec.limit)
+        if spec.child not in made:
+            mesh = FULL_MESHES.get(spec.child)
+            comment = "landmark" if spec.kind == "fixed" else None
+            u.link(spec.child, None if mesh is None else f"meshes/{mesh[0]}", comment)
+            made.add(spec.child)
+    return meshes, u.text(), joints
+
+
+# ----------------------------------------------------------------------------------------
 # Models
 # ----------------------------------------------------------------------------------------
 
@@ -661,8 +908,15 @@ def build_models() -> dict[str, str]:
     h.link("chin", comment="landmark: lowest front point of the chin")
     files["head_neck/head_neck.urdf"] = h.text()
 
+    full_meshes, full_urdf, full_joints = build_full_body(head, chin, upper, forearm)
+    for path, (mesh, title) in full_meshes.items():
+        validate(mesh, path)
+        files[path] = obj_text(mesh, title)
+    files["full_body/full_body.urdf"] = full_urdf
+    meshes.update(full_meshes)
+
     faces = {p: len(m.faces) for p, (m, _) in meshes.items()}
-    files["README.md"] = readme_text(chin, tip, faces, meshes)
+    files["README.md"] = readme_text(chin, tip, faces, meshes, full_joints)
     return files
 
 
@@ -675,7 +929,65 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def readme_text(chin: np.ndarray, tip: np.ndarray, faces: dict[str, int], meshes: dict) -> str:
+def full_body_readme(joints: Sequence[JointSpec]) -> str:
+    """The README section of ``full_body/full_body.urdf``, from the same joint list as the file."""
+    cols = ("joint", "type", "parent -> child", "origin (parent frame)", "axis", "positive", "limits")
+    moving, marks = [], []
+    for j in joints:
+        origin = "0" if not any(j.xyz) else "(" + ", ".join(fmt(v) for v in j.xyz) + ")"
+        if j.kind == "fixed":
+            marks.append(f"`{j.child}` (on `{j.parent}` at {origin})")
+            continue
+        axis = "(" + ", ".join(fmt(v) for v in j.axis) + ")"
+        unit = " m" if j.kind == "prismatic" else ""
+        lim = "none" if j.limit is None else f"{fmt(j.limit[0])} .. {fmt(j.limit[1])}{unit}"
+        moving.append((j.name, j.kind, f"{j.parent} -> {j.child}", origin, axis, j.meaning, lim))
+    table = markdown_table(cols, moving)
+    sx, sy, sz = SHOULDER
+    return f"""## `full_body/full_body.urdf` ({len(moving)} dof)
+
+The whole body of an average adult male ({fmt(HIP_HEIGHT + NECK_BASE_Z + NECK_LENGTH + head_top_point()[2])} m tall
+standing), free in the room: the upper body's neck, head and arms (each with a forearm
+pronation joint) on a trunk that bends at a lumbar joint, a pelvis, and two legs with feet.
+
+**The free root.** URDF has no floating joint that every reader accepts, so the root link
+`floor` (no geometry, the floor origin of the world: z = 0 is the floor) carries the pelvis by
+three prismatic joints along the world axes, then three revolute joints: yaw about the world
+vertical, then tilt about the turned left axis, then list about the tilted forward axis
+(intrinsic z-y-x Euler angles). At q = 0 the subject stands upright on the floor, facing +x, the
+pelvis origin (the mid-point of the hip centres) {fmt(HIP_HEIGHT)} m above the floor. The chain is
+singular where the tilt reaches +/-90 degrees (yaw and list turn about the same axis); the tilt's
+limits (+/-{fmt(FULL_LIMITS["pelvis_tilt"][1])} rad) keep it more than 20 degrees away. The yaw is
+`continuous`: a subject who turns round keeps an unwrapped yaw (2 pi after one full turn), and
+its outputs never jump by 2 pi.
+
+{table}
+
+Limits are the normal adult ranges of motion of the American Academy of Orthopaedic Surgeons
+(*Joint Motion: Method of Measuring and Recording*, 1965), rounded: lumbar (thoracolumbar)
+flexion 80 / extension 25 / lateral bend 35 / rotation 45 degrees, hip flexion 120 / extension
+30 / abduction 45 / adduction 30 / rotation 45, knee flexion 135, ankle plantar flexion 50 /
+dorsiflexion 20, forearm pronation and supination 80; the shoulders, elbows and neck keep the
+upper body's limits. The legs' axes are chosen like the arms' so that each joint has the same
+anatomical meaning on both sides; the left side is the mirror image of the right.
+
+Links and frames (at q = 0, in the pelvis frame): `pelvis` origin at the mid-point of the hip
+centres (0, +/-{fmt(HIP[1])}, {fmt(HIP[2])}); `torso` origin at the lumbar joint (0, 0, {fmt(LUMBAR_Z)}), its
+mesh the upper body's trunk above the waist with a rounded lower end inside the pelvis; the
+shoulders at (0, +/-{fmt(sy)}, {fmt(sz)}) and the neck base at (0, 0, {fmt(NECK_BASE_Z)}) as in the upper body;
+`*_elbow_link` (no geometry) between the elbow and the pronation joint, whose axis is the
+forearm's; `*_thigh` {fmt(THIGH_LENGTH)} m to the knee (radius {fmt(THIGH_RADII[0])} tapering to {fmt(THIGH_RADII[1])});
+`*_shank` {fmt(SHANK_LENGTH)} m to the ankle, the calf bulging backwards; `*_foot` origin at the ankle
+centre, a flat sole {fmt(ANKLE_HEIGHT)} m below it, from the heel ({fmt(FOOT_EXTENT[0])} m) to the toe tip
+({fmt(FOOT_EXTENT[1])} m) along +x. Links without geometry between the root's and the shoulders' and
+hips' joints are named after the joint (`pelvis_tx_link`, `r_hip_flex_link`, ...).
+
+Landmarks (links without geometry on fixed joints, reported in `links.csv` and written to the
+TRC file): {", ".join(marks)}.
+"""
+
+
+def readme_text(chin: np.ndarray, tip: np.ndarray, faces: dict[str, int], meshes: dict, full_joints) -> str:
     lim = {k: f"{fmt(lo)} .. {fmt(hi)}" for k, (lo, hi) in LIMITS.items()}
     ext = {}
     for p, (m, _) in meshes.items():
@@ -790,6 +1102,8 @@ a point on the chin): a fixed `torso` that is only the upper chest and shoulders
 z = {fmt(NECK_BASE_Z)}), a 3-dof neck and the same head and `chin` landmark.
 
 {head_table}
+
+{full_body_readme(full_joints)}
 
 ## Meshes
 

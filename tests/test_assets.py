@@ -28,7 +28,8 @@ MODELS = {"upper_body": UPPER_JOINTS, "head_neck": HEAD_JOINTS}
 
 
 def urdf_of(model: str) -> Path:
-    return assets.upper_body_urdf() if model == "upper_body" else assets.head_neck_urdf()
+    return {"upper_body": assets.upper_body_urdf, "head_neck": assets.head_neck_urdf,
+            "full_body": assets.full_body_urdf}[model]()  # fmt: skip
 
 
 def chain_of(model: str) -> pk.Chain:
@@ -155,7 +156,7 @@ def test_readme_tables_match_urdfs(model):
 
 def all_meshes():
     seen = {}
-    for model in MODELS:
+    for model in (*MODELS, "full_body"):
         for link, path in mesh_files(model).items():
             seen[path] = (model, link)
     return sorted(seen)
@@ -204,7 +205,7 @@ def test_assets_size():
 
 
 def test_meshes_named_by_urdfs_exist_and_are_relative():
-    for model in MODELS:
+    for model in (*MODELS, "full_body"):
         for mesh in ET.parse(urdf_of(model)).getroot().iter("mesh"):
             name = mesh.get("filename")
             assert name.startswith("meshes/") and (urdf_of(model).parent / name).is_file()
@@ -347,3 +348,112 @@ def test_landmark_links():
     assert set(upper.landmark_links) == {"r_fingertip", "l_fingertip", "chin"}
     head = read_urdf(urdf_of("head_neck"), allow_outside=True)
     assert "chin" in head.landmark_links and not any(head.link(n).visuals for n in head.landmark_links)
+
+
+# --------------------------------------------------------------------------------------
+# the full body
+
+
+FULL_JOINTS = [
+    "pelvis_tx", "pelvis_ty", "pelvis_tz", "pelvis_yaw", "pelvis_tilt", "pelvis_list",
+    "lumbar_flex", "lumbar_lat", "lumbar_rot", "neck_flex", "neck_rot",
+    *(f"{s}_{j}" for s in "rl" for j in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow", "pronation")),
+    *(f"{s}_{j}" for s in "rl" for j in ("hip_flex", "hip_abd", "hip_rot", "knee", "ankle")),
+]  # fmt: skip
+FULL_LANDMARKS = {"head_top", "chin"} | {
+    f"{s}_{n}" for s in "rl"
+    for n in ("shoulder_centre", "elbow_centre", "wrist_centre", "fingertip", "hip_centre", "knee_centre",
+              "ankle_centre", "heel", "toe")
+}  # fmt: skip
+
+
+def test_full_body_structure_and_readme():
+    from torchtrack.model import read_urdf
+
+    chain = chain_of("full_body")
+    assert chain.get_joint_parameter_names() == FULL_JOINTS
+    desc = read_urdf(assets.full_body_urdf())
+    assert set(desc.landmark_links) == FULL_LANDMARKS
+    kinds = {j.name: j.type for j in desc.joints if j.type != "fixed"}
+    assert [n for n, k in kinds.items() if k == "prismatic"] == ["pelvis_tx", "pelvis_ty", "pelvis_tz"]
+    assert kinds["pelvis_yaw"] == "continuous" and desc.root_link == "floor"
+    # the README's table states every moving joint's axis and limits as the file has them
+    text = (REPO / "assets" / "README.md").read_text()
+    section = text.split("## `full_body/full_body.urdf`")[1].split("\n## ")[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if line.startswith("| `") and cells[1] in ("revolute", "prismatic", "continuous"):
+            rows[cells[0].strip("`")] = cells
+    assert list(rows) == FULL_JOINTS
+    for j in desc.joints:
+        if j.type == "fixed":
+            continue
+        cells = rows[j.name]
+        np.testing.assert_allclose([float(v) for v in cells[4].strip("()").split(",")], j.axis, atol=1e-12)
+        if j.type == "continuous":
+            assert cells[6] == "none"
+        else:
+            lo, hi = (float(v.replace("m", "")) for v in cells[6].split(".."))
+            assert (lo, hi) == (j.lower, j.upper)
+
+
+def test_full_body_fk_matches_pytorch_kinematics_with_the_free_root():
+    """The project's kinematics against pytorch-kinematics on random poses, the free root included (yaw
+    beyond pi, translations of metres)."""
+    from torchtrack.model import BodyModel
+
+    body = BodyModel.from_urdf(assets.full_body_urdf(), dtype=torch.float64)
+    chain = chain_of("full_body")
+    gen = torch.Generator().manual_seed(3)
+    lo, hi = body.lower.clone(), body.upper.clone()
+    lo[3], hi[3] = -7.0, 7.0  # the continuous yaw: more than a turn either way
+    q = lo + (hi - lo) * torch.rand(16, body.n_dof, generator=gen, dtype=torch.float64)
+    ours = body.link_poses(q)
+    ref = chain.forward_kinematics(q)
+    for i, link in enumerate(body.link_names):
+        np.testing.assert_allclose(ours[:, i].numpy(), ref[link].get_matrix().numpy(), atol=1e-6, err_msg=link)
+
+
+def test_full_body_rest_pose_and_floor():
+    frames = fk(chain_of("full_body"), {})
+    z = {n: frames[n][2, 3] for n in FULL_LANDMARKS}
+    assert 1.65 < z["head_top"] < 1.85  # an average adult
+    for s, sy in (("r", -1), ("l", 1)):
+        assert z[f"{s}_hip_centre"] > z[f"{s}_knee_centre"] > z[f"{s}_ankle_centre"] > 0.05
+        assert 0.0 < z[f"{s}_heel"] < 0.05 and 0.0 < z[f"{s}_toe"] < 0.05
+        assert frames[f"{s}_toe"][0, 3] > 0.15 > -0.03 > frames[f"{s}_heel"][0, 3]  # toes forward
+        assert frames[f"{s}_hip_centre"][1, 3] * sy > 0.05
+    # the sole is flat on the floor (z = 0) at q = 0, and the landmarks of the feet lie on their meshes
+    for s in "rl":
+        foot = trimesh.load(mesh_files("full_body")[f"{s}_foot"], force="mesh")
+        sole = foot.vertices[:, 2].min() + frames[f"{s}_foot"][2, 3]
+        assert abs(sole) < 1e-6
+        for mark in ("heel", "toe"):
+            local = np.linalg.solve(frames[f"{s}_foot"], frames[f"{s}_{mark}"][:, 3])[:3]
+            assert abs(trimesh.proximity.signed_distance(foot, local[None])[0]) < 2e-3
+
+
+@pytest.mark.parametrize("side", ["r", "l"])
+def test_full_body_leg_and_forearm_signs(side):
+    chain = chain_of("full_body")
+    sy = -1.0 if side == "r" else 1.0
+    rest = fk(chain, {})
+
+    def at(values, link):
+        return fk(chain, values)[link][:3, 3] - rest[link][:3, 3]
+
+    knee, ankle, toe = f"{side}_knee_centre", f"{side}_ankle_centre", f"{side}_toe"
+    assert at({f"{side}_hip_flex": 0.5}, knee)[0] > 0.1  # flexion: the knee forward
+    assert at({f"{side}_hip_abd": 0.4}, knee)[1] * sy > 0.1  # abduction: away from the midline
+    d = at({f"{side}_hip_rot": 0.5}, toe)
+    assert d[1] * sy < -0.05  # internal rotation: the toes turn inwards
+    assert at({f"{side}_knee": 0.8}, ankle)[0] < -0.1  # flexion: the shank backwards
+    assert at({f"{side}_ankle": 0.3}, toe)[2] > 0.03  # dorsiflexion: the toes up
+    # pronation turns the palm backwards: the thumb side (+x of the forearm at rest) turns inwards
+    R = fk(chain, {f"{side}_pronation": 0.5})[f"{side}_forearm"][:3, :3]
+    assert R[:, 0][1] * sy < -0.3
+    # the root: yaw turns the subject to its left, tilt pitches it forward, list raises the left hip
+    assert fk(chain, {"pelvis_yaw": math.pi / 2})[toe][1, 3] > 0.15  # the toes, forward at rest, point left
+    assert fk(chain, {"pelvis_tilt": 0.3})["head_top"][0, 3] > rest["head_top"][0, 3] + 0.2
+    assert fk(chain, {"pelvis_list": 0.2})["l_hip_centre"][2, 3] > rest["l_hip_centre"][2, 3] + 0.01

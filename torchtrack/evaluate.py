@@ -28,13 +28,15 @@ class LinkError:
 
 @dataclass(frozen=True)
 class JointError:
-    """Absolute error of one joint, degrees (millimetres for prismatic joints is not distinguished)."""
+    """Absolute error of one joint: degrees for a rotation, millimetres for a prismatic joint (``unit``
+    says which; the field names keep ``deg``)."""
 
     joint: str
     mean_deg: float
     std_deg: float
     max_deg: float
     rms_deg: float
+    unit: str = "deg"
 
 
 @dataclass(frozen=True)
@@ -131,11 +133,15 @@ def evaluate(session_dir: str | Path, results_dir: str | Path, frames: np.ndarra
         common_j = np.intersect1d(np.intersect1d(common, np.asarray(gt_j.frames)), np.asarray(est_j.frames))
         gi = np.searchsorted(np.asarray(gt_j.frames), common_j)
         ei = np.searchsorted(np.asarray(est_j.frames), common_j)
+        prismatic = {j.name for j in session.urdf.joints if j.is_prismatic}
         for name in est_j.names:
             if name not in gt_j.names:
                 continue
             a = np.asarray(gt_j.q)[gi, list(gt_j.names).index(name)]
             b = np.asarray(est_j.q)[ei, list(est_j.names).index(name)]
+            if name in prismatic:
+                joints.append(JointError(name, *_stats(1000.0 * np.abs(a - b)), unit="mm"))
+                continue
             d = np.angle(np.exp(1j * (a - b)))  # wrapped: continuous joints near +-pi
             joints.append(JointError(name, *_stats(np.degrees(np.abs(d)))))
     return Evaluation(str(session_dir), str(results_dir), int(len(common)), links, joints)
@@ -150,7 +156,8 @@ def format_evaluation(ev: Evaluation) -> str:
         lines.append(f"{e.link:<{w}}  {e.mean_mm:8.2f} {e.std_mm:8.2f} {e.max_mm:8.2f} {e.rms_mm:8.2f}")
     if ev.joints:
         lines.append("")
-        lines.append(f"{'joint':<{w}}  {'mean deg':>8} {'std deg':>8} {'max deg':>8} {'rms deg':>8}")
+        lines.append(f"{'joint':<{w}}  {'mean':>8} {'std':>8} {'max':>8} {'rms':>8}")
         for e in ev.joints:
-            lines.append(f"{e.joint:<{w}}  {e.mean_deg:8.2f} {e.std_deg:8.2f} {e.max_deg:8.2f} {e.rms_deg:8.2f}")
+            stats = f"{e.mean_deg:8.2f} {e.std_deg:8.2f} {e.max_deg:8.2f} {e.rms_deg:8.2f}"
+            lines.append(f"{e.joint:<{w}}  {stats}  {e.unit}")
     return "\n".join(lines)

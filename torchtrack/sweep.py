@@ -421,9 +421,10 @@ def _session_metrics(session_dir: Path, result_dir: Path, landmarks: list[str]) 
         links = [e for e in ev.links if e.link in landmarks] or ev.links
         acc["landmark_mean_mm"] = sum(e.mean_mm for e in links) / len(links)
         acc["landmark_max_mm"] = max(e.max_mm for e in links)
-        if ev.joints:
-            acc["joint_mean_deg"] = sum(e.mean_deg for e in ev.joints) / len(ev.joints)
-            acc["joint_max_deg"] = max(e.max_deg for e in ev.joints)
+        rot = [e for e in ev.joints if e.unit == "deg"]  # prismatic joints are in millimetres
+        if rot:
+            acc["joint_mean_deg"] = sum(e.mean_deg for e in rot) / len(rot)
+            acc["joint_max_deg"] = max(e.max_deg for e in rot)
     return {**acc, **out}
 
 

@@ -76,6 +76,7 @@ def _accuracy(session_dir: Path, out: Path) -> tuple[dict[str, float | None], st
     if chosen:
         acc["landmark_mean_mm"] = sum(e["mean_mm"] for e in chosen) / len(chosen)
         acc["landmark_max_mm"] = max(e["max_mm"] for e in chosen)
+    joints = [e for e in joints if e.get("unit", "deg") == "deg"]  # prismatic joints are in millimetres
     if joints:
         acc["joint_mean_deg"] = sum(e["mean_deg"] for e in joints) / len(joints)
         acc["joint_max_deg"] = max(e["max_deg"] for e in joints)

@@ -7,11 +7,12 @@ annealed particle search does (Deutscher et al., cited by the paper): many candi
 are scored at once, in the batch dimension, by how well the model's silhouette agrees with
 the observed one in every camera, and the best are resampled with a shrinking spread.
 
-The search goes down the kinematic tree: the root part's own joints first (none for a torso
-fixed in the world), then every *limb* (a child part of the root part with its whole
-subtree) on its own, the limbs not yet found hidden so that their pixels cost every
-candidate alike. A second pass searches each limb again with all the others drawn, in a
-narrower range around what the first found. Joint limits bound every sample. The
+The search goes down the kinematic tree: the trunk's own joints first (none for a torso fixed
+in the world; the free pelvis's six, then the lumbar joints, for the whole body), then every
+*limb* (a child part of the trunk with its whole subtree: an arm, a leg, the neck) on its
+own, the limbs not yet found hidden so that their pixels cost every candidate alike. A second
+pass searches each limb again with all the others drawn, in a narrower range around what the
+first found. Joint limits bound every sample. The
 :class:`~torchtrack.tracker.Tracker` then refines the result with its own iterated update.
 
 Scoring (:class:`SilhouetteScorer`) works on a coarse cell grid (the longer image side in
@@ -44,7 +45,7 @@ from torchtrack.search.scorers import Backdrop, HullScorer, SilhouetteScorer
 
 __all__ = [
     "SilhouetteScorer", "HullScorer", "Backdrop", "SearchResult", "search_pose", "reacquire_part", "part_tree",
-    "limb_dofs", "limb_roots", "frame_hull", "frame_scorers", "find_start", "refine_pose",
+    "limb_dofs", "limb_roots", "trunk_parts", "frame_hull", "frame_scorers", "find_start", "refine_pose",
 ]
 
 
@@ -330,16 +331,16 @@ def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None
     q = (model.clamp(q.to(model.lower)).detach().cpu().double() * 1e5).round() / 1e5
     parent, own = part_tree(model)
     P = len(parent)
-    roots = [p for p in range(P) if parent[p] < 0]
+    trunk = trunk_parts(model)
     limbs = limb_roots(model)
     limbs.sort(key=lambda p: -sum(len(scorer.points[x]) for x in _subtree(parent, p)))
     broad = hull if hull is not None else scorer
     evals = 0
-    root_dofs = sorted({j for r in roots for j in own[r]})
-    if root_dofs:  # a free-floating root: its own joints first, every part drawn at the guess
-        pop, _, n = _anneal(broad, q, root_dofs, list(range(P)), None, settings, gen, seeds=q[None])
-        q, evals = pop[0].clone(), evals + n
-    found: list[int] = list(roots)
+    for t in trunk:  # a free-floating root, a bending trunk: their own joints first, every part drawn at the guess
+        if own[t]:
+            pop, _, n = _anneal(broad, q, sorted(own[t]), list(range(P)), None, settings, gen, seeds=q[None])
+            q, evals = pop[0].clone(), evals + n
+    found: list[int] = list(trunk)
     for p in limbs:  # first pass: each limb alone, over the parts found so far
         pop, _, dofs, n = _search_limb(broad, q, p, parent, own, Backdrop(q, found), settings, gen)
         if dofs:
@@ -419,6 +420,7 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
     q = (q.detach().cpu().double() * 1e5).round() / 1e5
     evals, p = 0, part
     best_q, best_p, score = q, part, float("inf")
+    trunk = set(trunk_parts(model))
     while True:
         parts = _subtree(parent, p)
         others = [x for x in range(len(parent)) if x not in parts]
@@ -434,17 +436,32 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
             evals += n
             if float(s[0]) < score:  # scores of one frame's silhouettes compare across levels
                 best_q, best_p, score = pop[0].clone(), p, float(s[0])
-        if parent[p] < 0 or parent[parent[p]] < 0:
-            break  # the limb's first part: its parent is a root, whose state is kept
+        if parent[p] < 0 or parent[p] in trunk:
+            break  # the limb's first part: its parent is the trunk, whose state is kept
         p = parent[p]
     return SearchResult(best_q, score, torch.zeros(0, model.n_dof, dtype=torch.float64),
                         torch.zeros(0, dtype=torch.float64), evals, part=best_p)
 
 
-def limb_roots(model) -> list[int]:
-    """The first part of every limb: the child parts of the root parts (an arm's upper arm, the head's neck)."""
+def trunk_parts(model) -> list[int]:
+    """The parts the limbs hang from, in tree order: the root parts, and below them every part with
+    two child parts or more (the full body's pelvis and torso; the upper body's torso)."""
     parent, _ = part_tree(model)
-    return [c for r in range(len(parent)) if parent[r] < 0 for c in range(len(parent)) if parent[c] == r]
+    P = len(parent)
+    trunk = [p for p in range(P) if parent[p] < 0]
+    for p in trunk:  # grows while it is walked: breadth first
+        for c in range(P):
+            if parent[c] == p and sum(parent[x] == c for x in range(P)) >= 2:
+                trunk.append(c)
+    return trunk
+
+
+def limb_roots(model) -> list[int]:
+    """The first part of every limb: the child parts of the trunk (:func:`trunk_parts`) outside it (an
+    arm's upper arm, the head's neck, a leg's thigh)."""
+    parent, _ = part_tree(model)
+    trunk = set(trunk_parts(model))
+    return [c for c in range(len(parent)) if parent[c] in trunk and c not in trunk]
 
 
 def frame_hull(model, cameras, root, silhouettes, settings, views: int) -> HullScorer | None:

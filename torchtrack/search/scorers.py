@@ -273,16 +273,29 @@ class HullScorer:
         sils = [None if c >= len(silhouettes) or silhouettes[c] is None else torch.as_tensor(silhouettes[c]).bool()
                 for c in range(len(self.cameras))]
         cams = self.cameras.to(dtype=torch.float32, device="cpu")
-        # a coarse carving finds the box the subject occupies; the fine one fills only that box
-        step = 4 * voxel
-        n = int(math.ceil(2 * reach / step))
-        lo = centre - reach
-        inside, _ = _carve(cams, sils, lo, step, (n, n, n))
-        idx = torch.nonzero(inside.reshape(n, n, n))
-        if len(idx):
-            lo, hi = lo + (idx.amin(0) - 1) * step, lo + (idx.amax(0) + 2) * step
-        else:
-            hi = lo + 2 * reach
+        # coarse carvings find the box the subject occupies, each in the box of the one before at half
+        # its step (conservative but the last: a voxel stays if its bounding sphere may touch every
+        # silhouette, so that a thin limb is not carved away), and the fine carving fills only that box
+        anchor, fine = centre - reach, 4 * voxel
+        n_fine = int(math.ceil(2 * reach / fine))
+        a, b = torch.zeros(3, dtype=torch.long), torch.full((3,), n_fine, dtype=torch.long)  # box, in fine steps
+        k = 2 ** max(0, math.ceil(math.log2(2 * reach / 24 / fine)))  # the first level's step, in fine steps
+        dists = [None if s is None else torch.as_tensor(ndimage.distance_transform_edt(~s.numpy()), dtype=torch.float32)
+                 for s in sils]  # fmt: skip
+        lo, hi = anchor, anchor + n_fine * fine
+        while True:
+            a = torch.div(a, k, rounding_mode="floor") * k  # each level's lattice: anchor + multiples of its step
+            shape = tuple(int(v) for v in torch.div(b - a + k - 1, k, rounding_mode="floor").clamp_min(1))
+            # conservative but the last level: plain centres at the fine step, as the fine carving
+            inside, _ = _carve(cams, sils, anchor + a * fine, k * fine, shape, dists=None if k == 1 else dists)
+            idx = torch.nonzero(inside.reshape(shape))
+            if not len(idx):
+                break
+            a, b = a + (idx.amin(0) - 1) * k, a + (idx.amax(0) + 2) * k
+            if k == 1:
+                lo, hi = anchor + a * fine, anchor + b * fine
+                break
+            k //= 2
         self.lo, self.voxel = lo, float(voxel)
         self.shape = tuple(int(math.ceil(float(hi[i] - lo[i]) / voxel)) for i in range(3))
         self._lo32, self._shape32 = lo.float(), torch.tensor(self.shape, dtype=torch.int32)
@@ -367,9 +380,13 @@ class HullScorer:
 _NO_SAMPLE = 2**31 - 1  # a voxel of HullScorer's grid that no sample has reached
 
 
-def _carve(cams, sils, lo: torch.Tensor, step: float, shape) -> tuple[torch.Tensor, torch.Tensor]:
+def _carve(cams, sils, lo: torch.Tensor, step: float, shape, dists=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Carve the voxel centres ``lo + (i + 1/2) step`` of a grid of ``shape``: (V,) whether no camera
-    sees the voxel outside its silhouette and at least two see it, and (V,) how many see it."""
+    sees the voxel outside its silhouette and at least two see it, and (V,) how many see it.
+
+    With ``dists`` (per camera, each pixel's distance to the silhouette), a voxel counts as inside a
+    silhouette when its bounding sphere's image (with a margin) may reach it: conservative, for
+    coarse grids."""
     axes = [lo[i] + (torch.arange(shape[i], dtype=torch.float64) + 0.5) * step for i in range(3)]
     X = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).float()
     seen = torch.zeros(len(X), dtype=torch.int32)
@@ -378,11 +395,17 @@ def _carve(cams, sils, lo: torch.Tensor, step: float, shape) -> tuple[torch.Tens
         if sil is None or not bool(sil.any()):
             continue
         H, W = sil.shape
-        uv, valid = cams.subset([c]).project(X, return_valid=True)
+        cam = cams.subset([c])
+        uv, depth, valid = cam.project(X, return_depth=True, return_valid=True)
         px = uv[0].round().long()
         ok = valid[0] & (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
         hit = torch.zeros(len(X), dtype=torch.bool)
-        hit[ok] = sil[px[ok, 1], px[ok, 0]]
+        if dists is None:
+            hit[ok] = sil[px[ok, 1], px[ok, 0]]
+        else:
+            f = float(cam.K[0, :2, :2].abs().max())
+            reach_px = 1.3 * f * (0.87 * step) / depth[0, ok].clamp_min(1e-3) + 1.0
+            hit[ok] = dists[c][px[ok, 1], px[ok, 0]] <= reach_px
         seen += ok.int()
         inside &= hit | ~ok
     return inside & (seen >= 2), seen

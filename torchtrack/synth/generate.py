@@ -33,7 +33,11 @@ __all__ = ["synthesize", "posed_meshes", "add_arguments", "build_parser", "run_f
 def _asset(model_name: str) -> Path:
     from torchtrack import assets
 
-    return Path(assets.head_neck_urdf() if model_name == "head_neck" else assets.upper_body_urdf())
+    if model_name == "head_neck":
+        return Path(assets.head_neck_urdf())
+    if model_name == "full_body":
+        return Path(assets.full_body_urdf())
+    return Path(assets.upper_body_urdf())
 
 
 def _toml_safe(v):

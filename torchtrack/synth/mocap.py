@@ -382,6 +382,93 @@ def _solve_arm(model, links, lpts, tg, dofs, du, df, side, lo, hi) -> np.ndarray
     return out
 
 
+def solve_arms(model, directions: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], out: np.ndarray) -> np.ndarray:
+    """Fit the arms to segment directions in the torso frame, writing their joints into ``out``.
+
+    The directions are re-scaled to the model's own segment lengths from its shoulder centre
+    at q = 0, so only the joints of the arms move (:func:`_solve_arm`).
+
+    Args:
+        directions: side ("r", "l") -> unit (F, 3) upper-arm, forearm and hand directions in the
+            model's torso frame.
+        out: (F, D) joint values, updated in place.
+
+    Returns:
+        (F, sides) RMS residual of the elbow and wrist targets, metres.
+    """
+    names = list(model.joint_names)
+    J = {n: i for i, n in enumerate(names)}
+    dt = getattr(model, "dtype", torch.float64)
+    lp0 = model.link_poses(torch.zeros(1, len(names), dtype=dt))[0].detach().cpu().double().numpy()
+    lo = model.lower.detach().cpu().double().numpy()
+    hi = model.upper.detach().cpu().double().numpy()
+    res = np.zeros((len(out), len(directions)))
+    for si, (sd, (du, df, dh)) in enumerate(directions.items()):
+        links, lpts = _arm_links(model, sd)
+        P = np.einsum("kij,kj->ki", lp0[links, :3, :3], lpts) + lp0[links, :3, 3]
+        L = np.linalg.norm(np.diff(P, axis=0), axis=1)
+        dofs = [J[f"{sd}_{x}"] for x in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow")]
+        e_t = P[0] + L[0] * du
+        w_t = e_t + L[1] * df
+        tg = np.stack([e_t, w_t, w_t + L[2] * dh], axis=1)  # (F, 3, 3)
+        out[:, dofs] = _solve_arm(model, links[1:], lpts[1:], tg, dofs, du, df, sd, lo, hi)
+        for k in range(len(out)):
+            q = torch.as_tensor(out[k], dtype=dt)[None]
+            x, _ = model.point_jacobian(q, links[1:3], lpts[1:3])
+            x = x[0].detach().cpu().double().numpy()
+            res[k, si] = float(np.sqrt(np.mean(np.sum((x - tg[k, :2]) ** 2, 1))))
+    return res
+
+
+def solve_neck(model, D_head: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Fit the neck joints so that the head turns by ``D_head`` (F, 3, 3) from its rest pose,
+    relative to the torso; writes into ``out`` (F, D) and returns the (F,) residual angles."""
+    names = list(model.joint_names)
+    J = {n: i for i, n in enumerate(names)}
+    dt = getattr(model, "dtype", torch.float64)
+    neck = [J[n] for n in ("neck_flex", "neck_lat", "neck_rot") if n in J]
+    head_link = next((i for i, n in enumerate(model.link_names) if n in ("head", "skull", "head_link")), None)
+    if head_link is None:
+        head_link = list(model.link_names).index("chin") if "chin" in model.link_names else None
+    res = np.zeros(len(out))
+    if not neck or head_link is None:
+        return res
+    lo = model.lower.detach().cpu().double().numpy()
+    hi = model.upper.detach().cpu().double().numpy()
+    torso = _torso_link(model)
+    from scipy.optimize import least_squares
+
+    def head_in_torso(qq):
+        T = model.link_poses(torch.as_tensor(qq, dtype=dt)[None])[0].detach().cpu().double().numpy()
+        return T[torso, :3, :3].T @ T[head_link, :3, :3]
+
+    base = np.zeros(len(names))
+    R_head0 = head_in_torso(base)
+    for k in range(len(out)):
+        q = out[k].copy()
+        if k:
+            q[neck] = out[k - 1, neck]  # continuity of the neck fit
+        Rt = D_head[k] @ R_head0
+        qn0, qb = q[neck].copy(), base.copy()
+
+        def resid(v, qn0=qn0, Rt=Rt, qb=qb):
+            qq = qb.copy()
+            qq[neck] = v
+            return np.concatenate([_rotvec(Rt.T @ head_in_torso(qq)), 0.02 * (v - qn0)])
+
+        sol = least_squares(resid, qn0, bounds=(lo[neck] - 1e-12, hi[neck] + 1e-12), xtol=1e-10, diff_step=1e-6)
+        q[neck] = sol.x
+        res[k] = float(np.linalg.norm(resid(sol.x)[:3]))
+        out[k] = q
+    return res
+
+
+def _torso_link(model) -> int:
+    """Index of the link the neck and shoulders hang from (``torso``, else the root link)."""
+    names = list(model.link_names)
+    return names.index("torso") if "torso" in names else 0
+
+
 def _window(n_src: int, n_out: int, rate: float, fps: float, peak: int) -> np.ndarray:
     """Source-frame times (fractional indices) of an output window placed around ``peak``."""
     span = (n_out - 1) * rate / fps
@@ -466,67 +553,9 @@ def tennis_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0, *
     D_head = _interp(np.einsum("fij,kj->fik", R_rel, R_ref), s)  # rotation since neutral
 
     names = list(model.joint_names)
-    J = {n: i for i, n in enumerate(names)}
-    dt = getattr(model, "dtype", torch.float64)
-    q = np.zeros(len(names))
-    lp0 = model.link_poses(torch.zeros(1, len(names), dtype=dt))[0].detach().cpu().double().numpy()
-    arm_info = {}
-    for sd in sides:
-        links, lpts = _arm_links(model, sd)
-        P = np.einsum("kij,kj->ki", lp0[links, :3, :3], lpts) + lp0[links, :3, 3]
-        lengths = np.linalg.norm(np.diff(P, axis=0), axis=1)
-        arm_info[sd] = (
-            links,
-            lpts,
-            P[0],
-            lengths,
-            [J[f"{sd}_{x}"] for x in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow")],
-        )
-    neck = [J[n] for n in ("neck_flex", "neck_lat", "neck_rot") if n in J]
-    head_link = next((i for i, n in enumerate(model.link_names) if n in ("head", "skull", "head_link")), None)
-    if head_link is None:
-        head_link = list(model.link_names).index("chin") if "chin" in model.link_names else None
-    R_head0 = lp0[head_link, :3, :3] if head_link is not None else np.eye(3)
-    lo = model.lower.detach().cpu().double().numpy()
-    hi = model.upper.detach().cpu().double().numpy()
-
     out = np.zeros((n_frames, len(names)))
-    res_arm = np.zeros((n_frames, len(sides)))
-    res_head = np.zeros(n_frames)
-    from scipy.optimize import least_squares
-
-    for si, sd in enumerate(sides):
-        links, lpts, S0, L, dofs = arm_info[sd]
-        du, df, dh = pts[sd]
-        e_t = S0 + L[0] * du
-        w_t = e_t + L[1] * df
-        tg = np.stack([e_t, w_t, w_t + L[2] * dh], axis=1)  # (n_frames, 3, 3)
-        out[:, dofs] = _solve_arm(model, links[1:], lpts[1:], tg, dofs, du, df, sd, lo, hi)
-        for k in range(n_frames):
-            x, _ = model.point_jacobian(torch.as_tensor(out[k], dtype=dt)[None], links[1:3], lpts[1:3])
-            x = x[0].detach().cpu().double().numpy()
-            res_arm[k, si] = float(np.sqrt(np.mean(np.sum((x - tg[k, :2]) ** 2, 1))))
-    for k in range(n_frames):
-        q = out[k].copy()
-        if k and neck:
-            q[neck] = out[k - 1, neck]  # continuity of the neck fit
-        if neck and head_link is not None:
-            Rt = D_head[k] @ R_head0
-            qn0, qb = q[neck].copy(), q.copy()
-
-            def resid(v, qn0=qn0, Rt=Rt, qb=qb):
-                qq = qb.copy()
-                qq[neck] = v
-                Rm = model.link_poses(torch.as_tensor(qq, dtype=dt)[None])[0, head_link, :3, :3]
-                Rm = Rm.detach().cpu().double().numpy()
-                return np.concatenate([_rotvec(Rt.T @ Rm), 0.02 * (v - qn0)])
-
-            sol = least_squares(
-                resid, qn0, bounds=(lo[neck] - 1e-12, hi[neck] + 1e-12), xtol=1e-10, diff_step=1e-6
-            )
-            q[neck] = sol.x
-            res_head[k] = float(np.linalg.norm(resid(sol.x)[:3]))
-        out[k] = q
+    res_arm = solve_arms(model, pts, out)
+    res_head = solve_neck(model, D_head, out)
     info = {
         "source": str(path),
         "source_rate_hz": rate,

@@ -12,6 +12,8 @@ of the subject in the world and the working volume the rig should frame.
 * ``head`` — the head-motion case study: flexion, lateral bend and rotation of the neck,
   so a point on the chin traces a non-trivial 3D path.
 * ``mocap`` — a real tennis serve (:mod:`torchtrack.synth.mocap`) retargeted to the model.
+* ``fullbody`` — the same tennis serve on the full-body model, pelvis and legs included
+  (:mod:`torchtrack.synth.fullbody`).
 * ``acquire`` — the modelling protocol (``torchtrack acquire``): both arms held away from the
   body and moved through their range (abduction, elbow flexion, forward flexion, axial
   rotation), the head turning and nodding, so that every part is seen apart from the others.
@@ -49,7 +51,7 @@ SUBJECT_ROOT_XYZ = (0.0, 0.0, 1.0)
 #: Groove plate, in the torso (root) frame: centre of the circle, in front of the right side.
 GROOVE_CENTRE = (0.46, -0.24, 0.20)
 
-PROTOCOLS = ("groove", "twoarm", "head", "mocap", "acquire")
+PROTOCOLS = ("groove", "twoarm", "head", "mocap", "acquire", "fullbody")
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,7 @@ class Motion:
 
     Attributes:
         name: protocol name.
-        model: ``"upper_body"`` or ``"head_neck"`` (the asset the session uses).
+        model: ``"upper_body"``, ``"head_neck"`` or ``"full_body"`` (the asset the session uses).
         joint_names: the model's non-fixed joints, the columns of ``q``.
         q: (T, D) float64 joint values, radians.
         fps: frames per second.
@@ -86,8 +88,9 @@ class Motion:
 
 
 def protocol_model(name: str) -> str:
-    """The asset a protocol animates: ``"head_neck"`` for ``head``, else ``"upper_body"``."""
-    return "head_neck" if name == "head" else "upper_body"
+    """The asset a protocol animates: ``"head_neck"`` for ``head``, ``"full_body"`` for ``fullbody``,
+    else ``"upper_body"``."""
+    return {"head": "head_neck", "fullbody": "full_body"}.get(name, "upper_body")
 
 
 def minimum_jerk(tau: np.ndarray) -> np.ndarray:
@@ -445,8 +448,8 @@ def acquire(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Mot
     return Motion("acquire", "upper_body", tuple(names), q, float(fps))
 
 
-_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150, "acquire": 150}
-_DEFAULT_FPS = {"groove": 30.0, "twoarm": 30.0, "head": 30.0, "mocap": 50.0, "acquire": 30.0}
+_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150, "acquire": 150, "fullbody": 150}
+_DEFAULT_FPS = {"groove": 30.0, "twoarm": 30.0, "head": 30.0, "mocap": 50.0, "acquire": 30.0, "fullbody": 50.0}
 
 
 def make_motion(
@@ -475,6 +478,10 @@ def make_motion(
         return head(model, n, f, seed)
     if name == "acquire":
         return acquire(model, n, f, seed)
+    if name == "fullbody":
+        from torchtrack.synth.fullbody import full_body_serve
+
+        return full_body_serve(model, n, f, seed)
     from torchtrack.synth.mocap import tennis_serve
 
     return tennis_serve(model, n, f, seed)

@@ -5,6 +5,8 @@
   above, each 2.5 m from the centre of the working volume and looking at it.
 * ``ring4`` — four cameras around the subject at 2.5 m, slightly elevated (15 degrees),
   at the front-right, back-right, back-left and front-left.
+* ``ring8`` — eight cameras around the subject at 3.5 m, every 45 degrees from the front,
+  elevated by 15 degrees: the whole body's rig (``ring4``'s four and four between them).
 * ``degenerate4`` — ``orthogonal3`` plus a fourth camera (``axial``) looking nearly along
   the right forearm's axis in the middle pose of the ``twoarm`` protocol: a degenerate view
   for camera-selection ablations.
@@ -24,9 +26,11 @@ from torchtrack.errors import ConfigError
 
 __all__ = ["RIGS", "RIG_DISTANCE", "make_rig", "focal_for"]
 
-RIGS = ("orthogonal3", "ring4", "degenerate4")
+RIGS = ("orthogonal3", "ring4", "ring8", "degenerate4")
 #: Camera distance from the working-volume centre (the paper's observation distance).
 RIG_DISTANCE = 2.5
+#: Rigs at another distance than :data:`RIG_DISTANCE` (when ``make_rig`` is not given one).
+_RIG_DISTANCES = {"ring8": 3.5}
 _DEFAULT_TARGET = (0.1, 0.0, 1.5)
 _DEFAULT_EXTENT = 1.5
 
@@ -72,7 +76,7 @@ def make_rig(
     *,
     target=None,
     extent: float | None = None,
-    distance: float = RIG_DISTANCE,
+    distance: float | None = None,
 ):
     """Build a named rig, or load a ``calibration.toml``.
 
@@ -82,7 +86,7 @@ def make_rig(
         target: (3,) world point the cameras look at (default: the upper body's working volume).
         extent: working-volume size in metres that must fit the images (default 1.5: the upper
             body with raised arms).
-        distance: camera distance from ``target``.
+        distance: camera distance from ``target`` (default: :data:`RIG_DISTANCE`, 3.5 m for ``ring8``).
 
     Returns:
         ``torchtrack.camera.Cameras`` (float64).
@@ -102,6 +106,7 @@ def make_rig(
         raise ConfigError(
             None, f"unknown rig {sname!r}; choose one of {', '.join(RIGS)} or a calibration.toml"
         )
+    distance = float(_RIG_DISTANCES.get(sname, RIG_DISTANCE) if distance is None else distance)
     w, h = int(size[0]), int(size[1])
     if w < 8 or h < 8:
         raise ConfigError(None, f"image size must be at least 8x8, got {w}x{h}")
@@ -123,6 +128,13 @@ def make_rig(
         ):
             a = np.radians(az)
             names.append(nm)
+            eyes.append(c + distance * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]))
+            ups.append([0, 0, 1])
+    if sname == "ring8":
+        el = np.radians(15.0)
+        for k in range(8):
+            a = np.radians(45.0 * k)
+            names.append(f"cam{k * 45:03d}")
             eyes.append(c + distance * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]))
             ups.append([0, 0, 1])
     targets = [c] * len(names)
