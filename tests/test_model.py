@@ -181,6 +181,17 @@ ERROR_CASES = {
     "unknown_type": (link("a") + link("b") + joint("j", "hinge", "a", "b"), "unknown type 'hinge'"),
     "capsule": (link("a", '<capsule radius="1" length="1"/>'), "unsupported geometry <capsule>"),
     "duplicate_link": (link("a") + link("a"), "defined twice"),
+    "two_floating_roots": (  # two free chains, each of a prismatic and a revolute joint from its own root
+        "".join(link(n) for n in ("w1", "s1", "p1", "w2", "s2", "p2"))
+        + joint("x1", "prismatic", "w1", "s1", limit=(-1, 1)) + joint("y1", "revolute", "s1", "p1")
+        + joint("x2", "prismatic", "w2", "s2", limit=(-1, 1)) + joint("y2", "revolute", "s2", "p2"),
+        "more than one root link",
+    ),
+    "deep_chain": (
+        "".join(link(f"l{i}") for i in range(80)) + "".join(joint(f"j{i}", "fixed", f"l{i}", f"l{i + 1}")
+                                                            for i in range(79)),
+        "more than 64 joints below the root link",
+    ),
 }
 
 

@@ -22,6 +22,9 @@ Conventions:
   ``Yrotation Zrotation Xrotation`` by default (``order="YZX"``), intrinsic, in the listed
   order: ``R = Ry(a) Rz(b) Rx(c)``. With the y-up root this order has its singularity
   only where the subject lies face up or down (a ZXY root is singular standing upright).
+  A revolute joint about a coordinate axis lists that axis first (``Zrotation Yrotation
+  Xrotation`` for a joint about z): its rotation is then the first channel alone, and a
+  free root's yaw joint turns through any angle without meeting a singularity.
 * **rotations**: each joint's rotation is ``R_parent^T R_child`` from the ``links.csv``
   quaternions (it includes the URDF origin ``rpy``), decomposed in the channel order and
   unwrapped over time (no 360 degree jumps), in degrees.
@@ -78,6 +81,20 @@ def _tree(desc):
     return children
 
 
+def _joint_order(joint, order: str) -> str:
+    """The rotation channel order of a joint: ``order``, but for a revolute joint about a coordinate
+    axis that axis first (then the others as in ``order``), so that its one rotation is the first
+    channel and never meets the order's singularity (a yaw joint turning through 90 degrees would in
+    the middle channel)."""
+    if not joint.is_revolute:
+        return order
+    axis = np.abs(np.asarray(joint.axis, dtype=np.float64))
+    if axis.max() < 0.999 * np.linalg.norm(axis):
+        return order
+    first = "XYZ"[int(np.argmax(axis))]
+    return first + order.replace(first, "")
+
+
 def write_bvh(
     path: str | os.PathLike,
     links: LinkTable,
@@ -96,7 +113,8 @@ def write_bvh(
         model: the subject model (``BodyModel``, ``UrdfDescription`` or URDF path).
         fps: the frame rate (default: from the time stamps); ``Frame Time = 1 / fps``.
         units: ``"cm"``, ``"m"`` or ``"mm"``.
-        order: rotation channel order, a permutation of ``"XYZ"``.
+        order: rotation channel order, a permutation of ``"XYZ"``: the root's, and every joint's but
+            a revolute joint about a coordinate axis, which lists that axis first.
         y_up: rotate the root to the y-up frame (see the module notes).
 
     Returns:
@@ -148,13 +166,14 @@ def write_bvh(
             c, k = joint.child, index[joint.child]
             i = index[link]
             offset = [float(f"{v * scale:.12g}") for v in joint.origin.xyz]  # 0.55 m -> 55.0 cm
-            chans = rot_channels
+            jorder = _joint_order(joint, order)
+            chans = [f"{a}rotation" for a in jorder]
             R_rel = np.swapaxes(R[:, i], -1, -2) @ R[:, k]
             if joint.is_prismatic:
-                chans = pos_channels + rot_channels
+                chans = pos_channels + chans
                 t_rel = np.einsum("tji,tj->ti", R[:, i], p[:, k] - p[:, i]) * scale
                 columns.append(t_rel)
-            columns.append(euler_angles(R_rel, order))
+            columns.append(euler_angles(R_rel, jorder))
             hierarchy.append(f"{pad}JOINT {c}\n{pad}{{\n")
             hierarchy.append(f"{pad}  OFFSET {fmt(offset)}\n")
             hierarchy.append(f"{pad}  CHANNELS {len(chans)} {' '.join(chans)}\n")

@@ -51,6 +51,9 @@ MAX_URDF_BYTES = 16 << 20
 MAX_LENGTH_M = 1000.0
 #: Largest magnitude of an origin's roll, pitch or yaw (radians).
 MAX_ANGLE_RAD = 1000.0
+#: Most joints from the root link to any link: a person needs about a dozen, a generated chain of
+#: thousands is a hostile or broken file (recursive readers and per-level loops would pay for it).
+MAX_CHAIN_DEPTH = 64
 
 #: Joint types the model supports (``continuous`` is a revolute joint without limits).
 JOINT_TYPES: tuple[str, ...] = ("revolute", "continuous", "prismatic", "fixed")
@@ -471,12 +474,19 @@ def read_urdf(
     children: dict[str, list[str]] = {}
     for joint in joints:
         children.setdefault(joint.parent, []).append(joint.child)
-    seen, stack = {roots[0]}, [roots[0]]
+    seen, stack, depth = {roots[0]}, [roots[0]], {roots[0]: 0}
     while stack:
-        for child in children.get(stack.pop(), []):
+        here = stack.pop()
+        for child in children.get(here, []):
             if child not in seen:
                 seen.add(child)
                 stack.append(child)
+                depth[child] = depth[here] + 1
+                if depth[child] > MAX_CHAIN_DEPTH:
+                    raise reader.fail(
+                        f"link {child!r} is more than {MAX_CHAIN_DEPTH} joints below the root link {roots[0]!r} "
+                        "(a joint chain deeper than torchtrack supports)"
+                    )
     if len(seen) != len(links):
         missing = [link.name for link in links if link.name not in seen]
         raise reader.fail(f"links not connected to the root link (a cycle): {', '.join(map(repr, missing))}")
