@@ -45,7 +45,8 @@ def main(argv=None) -> int:
     model = BodyModel.from_urdf(_asset(protocol_model(a.protocol)), dtype=torch.float64)
     motion = make_motion(a.protocol, model, seed=a.seed)
     t_motion = time.perf_counter() - t0
-    cams = cameras_from_rig(make_rig(a.rig, tuple(a.size), target=motion.target, extent=motion.extent))
+    rig = make_rig(a.rig, tuple(a.size), target=motion.target, extent=motion.extent, distance=motion.distance)
+    cams = cameras_from_rig(rig)
     names = list(model.link_names)
     parts = []
     for i, pn in enumerate(model.part_names):

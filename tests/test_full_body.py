@@ -115,3 +115,28 @@ def test_root_yaw_through_a_full_turn_in_every_output(body, tmp_path):
     motion = paths["bvh"].read_text(encoding="utf-8").split("Frame Time:")[1].strip().splitlines()[1:]
     values = np.array([[float(v) for v in line.split()] for line in motion])
     assert np.abs(np.diff(values, axis=0)).max() < 45.0  # degrees or centimetres per frame: no wrap
+
+
+def test_walk_plants_its_feet_and_turns_more_than_half_a_turn(body):
+    """``synth walk``: the published curves give a walking speed, the carrying foot does not slide on the
+    floor, and the circle turns the root by more than pi in five seconds."""
+    from torchtrack.synth.walk import gait_angles, walk
+
+    motion = walk(body, n_frames=150)
+    info = motion.info
+    assert 0.8 < info["mean_speed_m_s"] < 1.5 and info["yaw_turned_rad"] > math.pi
+    # the hip's curve is Perry's: 20 degrees at initial contact, 10 of extension at the end of stance
+    ang = gait_angles(np.array([0.0, 0.5]))
+    np.testing.assert_allclose(np.degrees(ang["r_hip_flex"]), [20.0, -10.0], atol=1e-9)
+    np.testing.assert_allclose(np.degrees(ang["l_hip_flex"]), [-10.0, 20.0], atol=1e-9)
+    T = body.link_poses(torch.as_tensor(motion.q)).numpy()
+    names = list(body.link_names)
+    heel = T[:, names.index("r_heel"), :3, 3]
+    # mid stance of the right foot (phase 0.15 to 0.3 of each cycle): its heel (3 cm above the sole) neither
+    # slides nor lifts
+    phase = np.mod(np.arange(150) / motion.fps / 1.1, 1.0)
+    stance = np.flatnonzero((phase > 0.15) & (phase < 0.3))
+    runs = np.split(stance, np.flatnonzero(np.diff(stance) > 1) + 1)
+    for run in runs:
+        if len(run) > 2:
+            assert np.ptp(heel[run, 0]) < 0.02 and np.ptp(heel[run, 1]) < 0.02 and heel[run, 2].max() < 0.08

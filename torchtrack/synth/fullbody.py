@@ -285,7 +285,7 @@ def full_body_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0
     spread = float(np.max(np.linalg.norm(reach - reach.mean(0), axis=1))) if n_frames else 0.0
     target = (float(reach[:, 0].mean()), float(reach[:, 1].mean()), 1.05)
     return Motion("fullbody", "full_body", tuple(names), out, float(fps), root_xyz=(0.0, 0.0, 0.0),
-                  target=target, extent=2.5 + 2.0 * spread, info=info)  # fmt: skip
+                  target=target, extent=2.0 * (spread + 1.15), distance=3.0, info=info)  # fmt: skip
 
 
 def _orthonormal(R: np.ndarray) -> np.ndarray:

@@ -143,7 +143,7 @@ def synthesize(
     urdf = _asset(model_name)
     model = BodyModel.from_urdf(urdf, dtype=torch.float64)
     motion = make_motion(protocol, model, n_frames=frames, fps=fps, seed=seed)
-    cams = make_rig(rig, size, target=motion.target, extent=motion.extent)
+    cams = make_rig(rig, size, target=motion.target, extent=motion.extent, distance=motion.distance)
     pcams = cameras_from_rig(cams)
 
     # the subject's true shape: the model's meshes plus a smooth seeded displacement field

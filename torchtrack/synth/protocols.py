@@ -14,6 +14,8 @@ of the subject in the world and the working volume the rig should frame.
 * ``mocap`` — a real tennis serve (:mod:`torchtrack.synth.mocap`) retargeted to the model.
 * ``fullbody`` — the same tennis serve on the full-body model, pelvis and legs included
   (:mod:`torchtrack.synth.fullbody`).
+* ``walk`` — normal gait on a circle on the full-body model, from published joint-angle curves
+  (:mod:`torchtrack.synth.walk`).
 * ``acquire`` — the modelling protocol (``torchtrack acquire``): both arms held away from the
   body and moved through their range (abduction, elbow flexion, forward flexion, axial
   rotation), the head turning and nodding, so that every part is seen apart from the others.
@@ -51,7 +53,7 @@ SUBJECT_ROOT_XYZ = (0.0, 0.0, 1.0)
 #: Groove plate, in the torso (root) frame: centre of the circle, in front of the right side.
 GROOVE_CENTRE = (0.46, -0.24, 0.20)
 
-PROTOCOLS = ("groove", "twoarm", "head", "mocap", "acquire", "fullbody")
+PROTOCOLS = ("groove", "twoarm", "head", "mocap", "acquire", "fullbody", "walk")
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,7 @@ class Motion:
         root_rpy: world orientation of the model root (URDF roll, pitch, yaw).
         target: (3,) world point the rig looks at (centre of the working volume).
         extent: size in metres of the working volume the images must hold.
+        distance: camera distance from ``target`` the rig should take (None: the rig's own).
         info: protocol-specific diagnostics (IK residuals in metres, ...).
     """
 
@@ -81,6 +84,7 @@ class Motion:
     target: tuple[float, float, float] = (0.1, 0.0, 1.5)
     extent: float = 1.5
     info: dict = field(default_factory=dict)
+    distance: float | None = None
 
     @property
     def n_frames(self) -> int:
@@ -88,9 +92,9 @@ class Motion:
 
 
 def protocol_model(name: str) -> str:
-    """The asset a protocol animates: ``"head_neck"`` for ``head``, ``"full_body"`` for ``fullbody``,
-    else ``"upper_body"``."""
-    return {"head": "head_neck", "fullbody": "full_body"}.get(name, "upper_body")
+    """The asset a protocol animates: ``"head_neck"`` for ``head``, ``"full_body"`` for ``fullbody``
+    and ``walk``, else ``"upper_body"``."""
+    return {"head": "head_neck", "fullbody": "full_body", "walk": "full_body"}.get(name, "upper_body")
 
 
 def minimum_jerk(tau: np.ndarray) -> np.ndarray:
@@ -448,8 +452,10 @@ def acquire(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Mot
     return Motion("acquire", "upper_body", tuple(names), q, float(fps))
 
 
-_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150, "acquire": 150, "fullbody": 150}
-_DEFAULT_FPS = {"groove": 30.0, "twoarm": 30.0, "head": 30.0, "mocap": 50.0, "acquire": 30.0, "fullbody": 50.0}
+_DEFAULT_FRAMES = {"groove": 120, "twoarm": 180, "head": 150, "mocap": 150, "acquire": 150, "fullbody": 150,
+                   "walk": 150}  # fmt: skip
+_DEFAULT_FPS = {"groove": 30.0, "twoarm": 30.0, "head": 30.0, "mocap": 50.0, "acquire": 30.0, "fullbody": 50.0,
+                "walk": 30.0}  # fmt: skip
 
 
 def make_motion(
@@ -482,6 +488,10 @@ def make_motion(
         from torchtrack.synth.fullbody import full_body_serve
 
         return full_body_serve(model, n, f, seed)
+    if name == "walk":
+        from torchtrack.synth.walk import walk
+
+        return walk(model, n, f, seed)
     from torchtrack.synth.mocap import tennis_serve
 
     return tennis_serve(model, n, f, seed)
