@@ -189,10 +189,17 @@ def test_mot_round_trip(results, exported, model):
     assert mot["header"] == {
         "version": "1", "nRows": str(len(FRAMES)), "nColumns": str(model.n_dof + 1), "inDegrees": "yes",
     }  # fmt: skip
-    assert mot["labels"] == ["time", *model.joint_names]
+    # the arm's flexion, adduction and elbow take OpenSim's names and signs, the rest keep ours
+    renamed = {f"{s}_{ours}": (f"{theirs}_{s}", sign) for s in "rl" for ours, theirs, sign in (
+        ("shoulder_flex", "arm_flex", 1), ("shoulder_abd", "arm_add", -1), ("elbow", "elbow_flex", 1))}
+    assert mot["labels"] == ["time", *(renamed.get(n, (n,))[0] for n in model.joint_names)]
+    signs = np.array([renamed.get(n, (n, 1))[1] for n in model.joint_names], dtype=float)
     np.testing.assert_allclose(mot["data"][:, 0], FRAMES / FPS, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(mot["data"][:, 1:], np.degrees(joints.q), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(mot["data"][:, 1:], np.degrees(joints.q) * signs, rtol=0, atol=1e-6)
     assert np.abs(mot["data"][:, 1:]).max() > 90.0  # really degrees
+    plain = parse_mot(write_mot(exported["mot"].parent / "plain.mot", joints, model, opensim_names=False))
+    assert plain["labels"] == ["time", *model.joint_names]
+    np.testing.assert_allclose(plain["data"][:, 1:], np.degrees(joints.q), rtol=0, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------

@@ -106,8 +106,11 @@ def test_root_yaw_through_a_full_turn_in_every_output(body, tmp_path):
     from test_export import bvh_world_positions, parse_mot, y_up
 
     mot = parse_mot(paths["mot"])
-    col = mot["labels"].index("pelvis_yaw")
+    col = mot["labels"].index("pelvis_yaw")  # the root keeps its own names
     np.testing.assert_allclose(mot["data"][:, col], np.degrees(turn), atol=1e-6)
+    col = mot["labels"].index("hip_flexion_r")  # a hip has OpenSim's
+    np.testing.assert_allclose(mot["data"][:, col], np.degrees(q[:, J.index("r_hip_flex")]), atol=1e-6)
+    assert "hip_adduction_l" in mot["labels"] and "knee_angle_r" in mot["labels"] and "l_hip_abd" not in mot["labels"]
     pos, _ = bvh_world_positions(paths["bvh"])
     expected_pos = y_up(poses[..., :3, 3]) * 100.0
     for k, name in enumerate(body.link_names):
@@ -129,14 +132,22 @@ def test_walk_plants_its_feet_and_turns_more_than_half_a_turn(body):
     ang = gait_angles(np.array([0.0, 0.5]))
     np.testing.assert_allclose(np.degrees(ang["r_hip_flex"]), [20.0, -10.0], atol=1e-9)
     np.testing.assert_allclose(np.degrees(ang["l_hip_flex"]), [-10.0, 20.0], atol=1e-9)
+    # the carrying foot's contact (the lowest of its heel, ball and toe) stays where it is on the floor
+    from torchtrack.synth.walk import ANKLE_TO_SOLE, BALL_X
+
     T = body.link_poses(torch.as_tensor(motion.q)).numpy()
     names = list(body.link_names)
-    heel = T[:, names.index("r_heel"), :3, 3]
-    # mid stance of the right foot (phase 0.15 to 0.3 of each cycle): its heel (3 cm above the sole) neither
-    # slides nor lifts
     phase = np.mod(np.arange(150) / motion.fps / 1.1, 1.0)
-    stance = np.flatnonzero((phase > 0.15) & (phase < 0.3))
-    runs = np.split(stance, np.flatnonzero(np.diff(stance) > 1) + 1)
-    for run in runs:
-        if len(run) > 2:
-            assert np.ptp(heel[run, 0]) < 0.02 and np.ptp(heel[run, 1]) < 0.02 and heel[run, 2].max() < 0.08
+    carry = np.where((phase >= 0.06) & (phase < 0.56), "r", "l")
+    slide = []
+    for k in range(1, 150):
+        if carry[k] != carry[k - 1]:
+            continue
+        s = carry[k]
+        foot = T[:, names.index(f"{s}_foot")]
+        pts = np.stack([T[:, names.index(f"{s}_heel"), :3, 3], T[:, names.index(f"{s}_toe"), :3, 3],
+                        foot[:, :3, 3] + foot[:, :3, :3] @ np.array([BALL_X, 0.0, -ANKLE_TO_SOLE])], axis=1)
+        c = int(np.argmin(pts[k - 1, :, 2]))
+        assert abs(pts[k - 1, c, 2]) < 1e-6  # on the floor
+        slide.append(np.linalg.norm(pts[k, c, :2] - pts[k - 1, c, :2]))
+    assert len(slide) > 100 and max(slide) < 1e-6

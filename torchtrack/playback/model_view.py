@@ -165,7 +165,9 @@ class ModelRenderer:
 
 
 def _skeleton_edges(description, link_names: Sequence[str]) -> np.ndarray:
-    """``(E, 2)`` (parent, child) link indices of the URDF's joints whose links are both in ``link_names``."""
+    """``(E, 2)`` (parent, child) link indices of the URDF's joints whose links are both in ``link_names``;
+    prismatic joints are no bones (a free root's translations would draw a line from the floor origin)."""
     idx = {n: i for i, n in enumerate(link_names)}
-    e = [(idx[j.parent], idx[j.child]) for j in description.joints if j.parent in idx and j.child in idx]
+    e = [(idx[j.parent], idx[j.child]) for j in description.joints
+         if j.parent in idx and j.child in idx and not j.is_prismatic]  # fmt: skip
     return np.asarray(e, dtype=np.int64).reshape(-1, 2)

@@ -421,13 +421,21 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
     evals, p = 0, part
     best_q, best_p, score = q, part, float("inf")
     trunk = set(trunk_parts(model))
+    starts = [q]
+    if part in trunk and parent[part] < 0 and hull is not None:  # a free root that drifted: also from the hull
+        moved = _centred_on(model, q, part, hull)
+        if moved is not None:
+            starts.append(moved)
+    # a trunk part carries the whole body: searched near the estimate (its range would be the room)
+    spread = TRUNK_SPREAD if part in trunk else None
     while True:
         parts = _subtree(parent, p)
         others = [x for x in range(len(parent)) if x not in parts]
         # the hull sees where a limb is in depth; the silhouettes, with every other part drawn, see an arm
         # hidden in a ghost of the hull (the volume before the torso that every camera's silhouette allows)
-        for broad_scorer in dict.fromkeys([broad, scorer]):
-            pop, _, dofs, n = _search_limb(broad_scorer, q, p, parent, own, Backdrop(q, others), settings, gen)
+        for broad_scorer, start in ((b, s) for b in dict.fromkeys([broad, scorer]) for s in starts):
+            pop, _, dofs, n = _search_limb(broad_scorer, start, p, parent, own, Backdrop(q, others), settings, gen,
+                                           spread=spread)
             evals += n
             if not dofs:
                 continue
@@ -441,6 +449,32 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
         p = parent[p]
     return SearchResult(best_q, score, torch.zeros(0, model.n_dof, dtype=torch.float64),
                         torch.zeros(0, dtype=torch.float64), evals, part=best_p)
+
+
+#: Spread of a trunk part's re-acquisition around the estimate, as a fraction of each joint's range
+#: (a free root's translation range is the room: 0.05 of 10 m is 0.5 m).
+TRUNK_SPREAD = 0.05
+
+
+def _centred_on(model, q: torch.Tensor, part: int, hull: HullScorer) -> torch.Tensor | None:
+    """``q`` (D,) with the root's prismatic joints moved so that ``part``'s link origin is over the middle
+    of the hull's box (its height kept), or None when no prismatic joint moves it."""
+    lk = int(model.part_link[part])
+    qq = q.to(device=model.device, dtype=model.dtype)[None]
+    x, J = model.point_jacobian(qq, torch.tensor([lk]), torch.zeros(1, 3, dtype=model.dtype, device=model.device),
+                                hull.root)
+    J = J[0, 0]  # (3, D): the link origin's Jacobian
+    pris = [j for j in range(model.n_dof) if not bool(model._dof_rev[j]) and float(J[:, j].abs().sum()) > 0]
+    if not pris:
+        return None
+    box = hull.lo + 0.5 * torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
+    delta = (box - x[0, 0].detach().cpu().double())
+    delta[2] = 0.0
+    A = J[:, pris].detach().cpu().double()
+    step = torch.linalg.lstsq(A, delta[:, None]).solution[:, 0]
+    out = q.clone()
+    out[pris] += step
+    return model.clamp(out.to(model.lower)).detach().cpu().double()
 
 
 def trunk_parts(model) -> list[int]:

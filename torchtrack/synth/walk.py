@@ -22,7 +22,7 @@ the stance foot's lowest point (heel early in stance, toe late) where it was on 
 and the lowest foot point at floor height, so the feet are planted and do not slide, while
 the pelvis's yaw turns steadily (:data:`TURN_RATE`) so that the subject walks a circle
 about the middle of the working volume, through more than half a turn in five seconds.
-The rig stands 4 m from the middle. The foot is rigid (no toe joint), so at toe-off its toe
+The rig stands 3 m from the middle. The foot is rigid (no toe joint), so at toe-off its toe
 tip dips below the floor by a few centimetres where a real foot's toes bend.
 """
 
@@ -38,7 +38,7 @@ __all__ = ["walk", "gait_angles", "CYCLE_S", "TURN_RATE"]
 #: Duration of one gait cycle (a cadence of 109 steps per minute).
 CYCLE_S = 1.1
 #: Pelvis yaw rate of the circle walked, rad/s.
-TURN_RATE = 1.0
+TURN_RATE = 1.4
 BALL_X = 0.14  # the ball of the foot (metatarsal heads), forward of the ankle, metres
 ANKLE_TO_SOLE = 0.075  # the full body's ankle height
 
@@ -133,4 +133,4 @@ def walk(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Motion
         "path_radius_m": spread,
     }
     return Motion("walk", "full_body", tuple(names), q, float(fps), root_xyz=(0.0, 0.0, 0.0),
-                  target=(0.0, 0.0, 0.95), extent=2.0 * (spread + 0.95), distance=4.0, info=info)  # fmt: skip
+                  target=(0.0, 0.0, 0.95), extent=2.0 * (spread + 0.95), distance=3.0, info=info)  # fmt: skip
