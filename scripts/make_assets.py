@@ -1,12 +1,14 @@
 #!/usr/bin/env python
 """Generate the subject models shipped in ``assets/``.
 
-Two URDF models of an adult male are written, each with its triangle meshes (ASCII OBJ):
+Three URDF models of an adult male are written, each with its triangle meshes (ASCII OBJ):
 
 * ``upper_body/``: a fixed torso, a 2-dof neck and head, and two 4-dof arms whose forearm
   mesh includes the wrist and a flat hand (the paper's forearm model); 10 dof.
 * ``head_neck/``: the feeding-device case study: a fixed upper chest, a 3-dof neck, the
   same head and a chin landmark.
+* ``full_body/``: the whole body, free in the room: a pelvis on six root joints, a 3-dof
+  lumbar joint, the neck and head, arms with a pronation joint, legs and feet; 31 dof.
 
 Every mesh is a loft of star-shaped cross-sections (rings of vertices joined by quads,
 closed by end caps), so it is watertight, outward-oriented and free of self-intersections
@@ -16,7 +18,7 @@ running it twice gives byte-identical files.
 Usage::
 
     python scripts/make_assets.py            # rewrites assets/ next to this script's repository
-    python scripts/make_assets.py --out DIR  # writes DIR/upper_body, DIR/head_neck, DIR/README.md
+    python scripts/make_assets.py --out DIR  # writes DIR/upper_body, DIR/head_neck, DIR/full_body, DIR/README.md
 
 Frames: z up, metres, the subject faces +x, y is the subject's left.
 """
@@ -1045,12 +1047,12 @@ python scripts/make_assets.py --out DIR    # writes the same files under DIR
 ```
 
 `tests/test_assets.py` checks that a fresh run reproduces the committed files byte for byte.
-From Python, `torchtrack.assets.upper_body_urdf()` and `torchtrack.assets.head_neck_urdf()`
-give the paths (`asset_path(*parts)` for anything else).
+From Python, `torchtrack.assets.upper_body_urdf()`, `torchtrack.assets.head_neck_urdf()` and
+`torchtrack.assets.full_body_urdf()` give the paths (`asset_path(*parts)` for anything else).
 
-Both models describe an adult male. **Frames: z up, metres; the subject faces +x and y is
+The models describe an adult male. **Frames: z up, metres; the subject faces +x and y is
 the subject's left.** Every joint origin has `rpy = 0`, so at q = 0 every link frame is
-parallel to the torso frame. Meshes are in their link's frame, ASCII OBJ, watertight,
+parallel to the root's frame. Meshes are in their link's frame, ASCII OBJ, watertight,
 outward-oriented, lofts of smooth star-shaped cross-sections (no self-intersections).
 Landmarks are small links on `fixed` joints, without geometry, so that they are reported
 in `links.csv`.

@@ -740,3 +740,41 @@ def test_cuda_matches_cpu():
     lim = torch.full((3,), 1.0, dtype=F64)
     gpu = iterated_update(u_pred.cuda(), P_pred.cuda(), cuda_measure, iterations=5, lower=-lim, upper=lim)
     torch.testing.assert_close(gpu.u.cpu(), cpu.u, rtol=1e-9, atol=1e-11)
+
+
+def test_pose_prior_is_a_textbook_measurement_of_the_held_joints():
+    """``[filter] pose_prior_std``: the appended rows are the measurement ``q_j = rest_j`` with variance
+    ``std^2`` for the full body's revolute joints but the free root's, and the update they give alone
+    is the textbook Kalman update; an element whose prior is off gets no row."""
+    from torchtrack.assets import full_body_urdf
+    from torchtrack.filter import ekf_update
+    from torchtrack.model import BodyModel
+    from torchtrack.tracker import _pose_prior, _with_pose_prior
+
+    model = BodyModel.from_urdf(full_body_urdf(), dtype=torch.float64, node_budget=400)
+    joints, rest = _pose_prior(model)
+    names = [model.joint_names[j] for j in joints.tolist()]
+    assert not any(n.startswith("pelvis_") for n in names) and "lumbar_flex" in names and "r_ankle" in names
+    assert len(names) == model.n_dof - 6
+    assert float(rest[names.index("r_knee")]) == 0.0  # the rest pose, inside the limits
+    D = model.n_dof
+    N = 2 * D
+    gen = torch.Generator().manual_seed(4)
+    u = torch.randn(2, N, generator=gen, dtype=torch.float64) * 0.3
+    A = torch.randn(2, N, N, generator=gen, dtype=torch.float64)
+    P = A @ A.transpose(1, 2) / N + 0.1 * torch.eye(N, dtype=torch.float64)
+    empty = (u.new_zeros(2, 0), u.new_zeros(2, 0, N), u.new_zeros(2, 0), torch.zeros(2, 0, dtype=torch.bool))
+    var = torch.tensor([0.25, 0.0], dtype=torch.float64)
+    residual, G, r_var, mask = _with_pose_prior(empty, u, joints, rest, var)
+    assert residual.shape == (2, len(joints)) and bool(mask[0].all()) and not bool(mask[1].any())
+    res = ekf_update(u, P, residual, G, r_var, mask)
+    # textbook: K = P H^T (H P H^T + R)^-1 on element 0; element 1 unchanged
+    H = torch.zeros(len(joints), N, dtype=torch.float64)
+    H[torch.arange(len(joints)), D + joints] = 1.0
+    S = H @ P[0] @ H.T + 0.25 * torch.eye(len(joints), dtype=torch.float64)
+    K = P[0] @ H.T @ torch.linalg.inv(S)
+    u_ref = u[0] + K @ (rest - u[0, D + joints])
+    P_ref = (torch.eye(N, dtype=torch.float64) - K @ H) @ P[0]
+    assert_close(res.u[0], u_ref, atol=1e-9, rtol=0)
+    assert_close(res.P[0], P_ref, atol=1e-9, rtol=0)
+    assert_close(res.u[1], u[1], atol=0, rtol=0)

@@ -96,6 +96,12 @@ class FilterSettings:
             difference (:func:`~torchtrack.filter.cancellation_damping`). The later linearisations
             are plain, so a fast motion still gets there; with fewer than 3 iterations it delays fast
             motion. 0: off.
+        pose_prior_std: standard deviation of a weak prior that pulls every revolute joint but the
+            free root's towards the model's rest pose (clamped to its limits), rad, applied at every
+            update as one more measurement per joint (robust: the Huber weights and the gate apply).
+            A joint that the outlines observe is held by them; one they barely observe (a hanging
+            arm's axial rotation against its forearm's pronation, a straight limb's twist) no
+            longer drifts without bound. 0: off.
     """
 
     damping: float = field(default=1.0, metadata=_range(0.0, 100.0))
@@ -110,6 +116,7 @@ class FilterSettings:
     huber: float = field(default=1.5, metadata=_range(0.0, 100.0))
     common_offset_std_px: float = field(default=0.5, metadata=_range(0.0, 100.0))
     search_damping: float = field(default=0.3, metadata=_range(0.0, 1e3))
+    pose_prior_std: float = field(default=0.0, metadata=_range(0.0, 100.0))
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,7 @@ FrameSource = Callable[[int], Sequence[Sequence[torch.Tensor | str]]]
 PER_BATCH_SETTINGS: dict[str, tuple[str, ...]] = {
     "filter": (
         "damping", "acc_std", "meas_std_px", "init_q_std", "init_qdot_std", "gate_chi2", "lost_nis", "lost_support",
-        "huber", "common_offset_std_px", "search_damping",
+        "huber", "common_offset_std_px", "search_damping", "pose_prior_std",
     ),
     "matching": ("eps_scale", "max_distance_px"),
     "evidence": ("unsupported_weight",),
@@ -75,7 +75,7 @@ PER_BATCH_SETTINGS: dict[str, tuple[str, ...]] = {
 
 
 #: the tracker's attributes that hold one row per batch element (:meth:`Tracker.subset` takes their rows)
-_PER_ROW_TENSORS = ("Phi", "Qd", "gate_chi2", "lost_nis", "huber", "offset_var", "search_damping")
+_PER_ROW_TENSORS = ("Phi", "Qd", "gate_chi2", "lost_nis", "huber", "offset_var", "search_damping", "prior_var")
 
 
 def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
@@ -100,6 +100,43 @@ def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
                         f"{value!r}), which cannot vary within a batch: track it in a separate run"
                     )
     return configs[0]
+
+
+def _pose_prior(model) -> tuple[torch.Tensor, torch.Tensor]:
+    """The joints the pose prior (``[filter] pose_prior_std``) holds, (J,) indices into q: the revolute
+    joints but the root parts' own (a free root's yaw must turn freely), and their rest values (J,):
+    0 clamped to the limits."""
+    from torchtrack.search import part_tree
+
+    parent, own = part_tree(model)
+    root_own = {j for p in range(len(parent)) if parent[p] < 0 for j in own[p]}
+    idx = [j for j in range(model.n_dof) if bool(model._dof_rev[j]) and j not in root_own]
+    joints = torch.tensor(idx, dtype=torch.long, device=model.device)
+    rest = model.clamp(torch.zeros(model.n_dof, dtype=model.dtype, device=model.device))[joints]
+    return joints, rest
+
+
+def _with_pose_prior(rows, u: torch.Tensor, joints: torch.Tensor, mean: torch.Tensor, var: torch.Tensor):
+    """Measurement ``rows`` with one pseudo-measurement per prior joint appended, ``q_j = mean_j`` with
+    variance ``var`` (B,) (a row of an element whose ``var`` is 0 is masked out); the rows are in no
+    group."""
+    if not bool((var > 0).any()) or len(joints) == 0:
+        return rows
+    residual, G, r_var, mask, *rest = rows
+    B, N = u.shape
+    D, J = N // 2, len(joints)
+    q = u[:, D:][:, joints]
+    res_p = mean.to(u).expand(B, J) - q
+    G_p = u.new_zeros(B, J, N)
+    G_p[:, torch.arange(J, device=u.device), D + joints] = 1.0
+    on = (var > 0).unsqueeze(-1).expand(B, J)
+    var_p = torch.where(on, var.to(u).unsqueeze(-1).expand(B, J), torch.ones_like(res_p))
+    out = [torch.cat([residual, res_p.to(residual)], 1), torch.cat([G, G_p.to(G)], 1),
+           torch.cat([r_var, var_p.to(r_var)], 1), torch.cat([mask, on.to(mask.device)], 1)]
+    if rest:
+        group = rest[0]
+        out.append(torch.cat([group, torch.full((B, J), -1, dtype=group.dtype, device=group.device)], 1))
+    return tuple(out)
 
 
 def _per_batch(
@@ -303,6 +340,8 @@ class Tracker:
         self.huber = torch.where(huber > 0, huber, torch.full_like(huber, float("inf")))
         self.offset_var = _per_batch(self.configs, "filter", "common_offset_std_px", like, square=True)
         self.search_damping = _per_batch(self.configs, "filter", "search_damping", like)
+        self.prior_var = _per_batch(self.configs, "filter", "pose_prior_std", like, square=True)
+        self._prior_joints, self._prior_mean = _pose_prior(model)
         a = self.config.appearance
         self._synthesize = functools.partial(
             synthesize_appearance, model, self.cameras, root=self.root, occluders=self.occluders,
@@ -441,7 +480,7 @@ class Tracker:
 
         def rows(u: torch.Tensor):
             last.append(measure(u))
-            return last[-1].rows
+            return _with_pose_prior(last[-1].rows, u, self._prior_joints, self._prior_mean, self.prior_var)
 
         update = iterated_update(
             predicted.u, predicted.P, rows, iterations=self.config.filter.iterations, gate_chi2=self.gate_chi2,
