@@ -744,7 +744,7 @@ def test_cuda_matches_cpu():
 
 def test_pose_prior_is_a_textbook_measurement_of_the_held_joints():
     """``[filter] pose_prior_std``: the appended rows are the measurement ``q_j = rest_j`` with variance
-    ``std^2`` for the full body's revolute joints but the free root's, and the update they give alone
+    ``std^2`` for the full body's revolute joints with limits, and the update they give alone
     is the textbook Kalman update; an element whose prior is off gets no row."""
     from torchtrack.assets import full_body_urdf
     from torchtrack.filter import ekf_update
@@ -754,8 +754,8 @@ def test_pose_prior_is_a_textbook_measurement_of_the_held_joints():
     model = BodyModel.from_urdf(full_body_urdf(), dtype=torch.float64, node_budget=400)
     joints, rest = _pose_prior(model)
     names = [model.joint_names[j] for j in joints.tolist()]
-    assert not any(n.startswith("pelvis_") for n in names) and "lumbar_flex" in names and "r_ankle" in names
-    assert len(names) == model.n_dof - 6
+    assert [n for n in names if n.startswith("pelvis_")] == ["pelvis_tilt", "pelvis_list"]  # not yaw, not xyz
+    assert "lumbar_flex" in names and "r_ankle" in names and len(names) == model.n_dof - 4
     assert float(rest[names.index("r_knee")]) == 0.0  # the rest pose, inside the limits
     D = model.n_dof
     N = 2 * D

@@ -293,3 +293,32 @@ def test_search_pose_refines_with_the_soft_silhouette(twoarm):
     _, after = refine_pose(model, s.cameras, root, sils, refined.q.float(), None, 0)
     assert float(after[0]) < float(before[0])
     assert refined.score == pytest.approx(float(scorer.score(refined.q[None].float())[0]))
+
+
+def test_search_grid_fine_enough_for_the_thinnest_part():
+    """``[search] cells_per_width``: the upper body seen as the synthetic rigs frame it keeps ``max_cells``;
+    the whole body framed from farther gets a finer grid, on which its thinnest part spans the asked
+    cells at the rig's target (the point the cameras look at), and never more than four times."""
+    import math
+
+    from torchtrack.assets import full_body_urdf, upper_body_urdf
+    from torchtrack.config import SearchSettings
+    from torchtrack.model import BodyModel
+    from torchtrack.search import search_cells
+    from torchtrack.synth.rigs import make_rig
+
+    settings = SearchSettings()
+    upper = BodyModel.from_urdf(upper_body_urdf(), node_budget=400)
+    assert search_cells(upper, make_rig("orthogonal3", (640, 480)), settings) == settings.max_cells
+    full = BodyModel.from_urdf(full_body_urdf(), node_budget=400)
+    target = (0.0, 0.0, 0.95)
+    cams = make_rig("ring4", (640, 480), target=target, extent=3.6, distance=3.0)
+    cells = search_cells(full, cams, settings)
+    assert settings.max_cells < cells <= 4 * settings.max_cells
+    widths = [2 * math.sqrt(abs(m.volume) / (math.pi * max(m.extents))) for m in full.part_meshes.values()]
+    px_per_m = float(cams.K[0, 0, 0]) / 3.0  # every camera 3 m from the target it looks at
+    assert min(widths) * px_per_m / (640 / cells) == pytest.approx(settings.cells_per_width, rel=0.02)
+    off = SearchSettings(cells_per_width=0.0)
+    assert search_cells(full, cams, off) == settings.max_cells
+    wide = make_rig("ring4", (640, 480), target=target, extent=5.5, distance=3.0)  # a wide lens: a small body
+    assert search_cells(full, wide, settings) == 4 * settings.max_cells

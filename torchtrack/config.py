@@ -96,8 +96,9 @@ class FilterSettings:
             difference (:func:`~torchtrack.filter.cancellation_damping`). The later linearisations
             are plain, so a fast motion still gets there; with fewer than 3 iterations it delays fast
             motion. 0: off.
-        pose_prior_std: standard deviation of a weak prior that pulls every revolute joint but the
-            free root's towards the model's rest pose (clamped to its limits), rad, applied at every
+        pose_prior_std: standard deviation of a weak prior that pulls every revolute joint with
+            limits (not a free root's continuous yaw, nor a translation) towards the model's rest
+            pose (clamped to its limits), rad, applied at every
             update as one more measurement per joint (robust: the Huber weights and the gate apply).
             A joint that the outlines observe is held by them; one they barely observe (a hanging
             arm's axial rotation against its forearm's pronation, a straight limb's twist) no
@@ -343,8 +344,12 @@ class SearchSettings:
         decay: the spread's factor per round, in (0, 1]; closer to 1 narrows more slowly.
         passes: passes over the limbs: the first searches each limb on its own over the parts
             found so far, the later ones each limb again among all the others, in a narrower range.
-        max_cells: the scoring grid's longer side, cells (the images are scored at this resolution).
-            Raise it when parts are thin in the image (a distant subject).
+        max_cells: the scoring grid's longer side, cells (the images are scored at this resolution),
+            at least; ``cells_per_width`` may ask for more.
+        cells_per_width: the grid is made fine enough (up to four times ``max_cells``) that the
+            model's thinnest part (its mean width, a forearm's) spans this many cells where the
+            cameras look (the point nearest their optical axes): a whole body seen from a few
+            metres has forearms a few pixels wide, which a coarse grid cannot place. 0: off.
         fit_support: ``init = "auto"`` keeps ``[initial]`` when at least this fraction of every
             part's surface samples falls inside the first frame's silhouettes; the re-acquisition
             of a part is accepted at the same fraction.
@@ -380,6 +385,7 @@ class SearchSettings:
     decay: float = field(default=0.6, metadata=_range(0.0, 1.0, lo_open=True))
     passes: int = field(default=2, metadata=_range(1, 20))
     max_cells: int = field(default=112, metadata=_range(16, 4096))
+    cells_per_width: float = field(default=2.0, metadata=_range(0.0, 100.0))
     fit_support: float = field(default=0.75, metadata=_range(0.0, 1.0))
     settle: int = field(default=2, metadata=_range(0, 100))
     start_q_std: float = field(default=0.05, metadata=_range(0.0, 10.0, lo_open=True))

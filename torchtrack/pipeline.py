@@ -304,7 +304,7 @@ def track_sessions(
     )
     source = _frame_source(opened, cameras)
     try:
-        starts = start_poses(tracker, opened, config.search, source, start, end)
+        starts = start_poses(tracker, opened, tracker.search_settings, source, start, end)
     except BaseException:
         source.close()
         tracker.close()

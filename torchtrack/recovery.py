@@ -22,9 +22,10 @@ __all__ = ["FrameViews", "LossMemory", "reacquire", "explain", "manage_hypothese
 
 class FrameViews:
     """The search's scorers of one frame's images, built on first use and shared by the recovery steps
-    of that frame: per source, the silhouette scorer of ``[search] max_cells`` (with the scorer of half
-    the cells, which checks what the model leaves unexplained) and the visual hull where at least
-    three cameras see a silhouette."""
+    of that frame: per source, the silhouette scorer of the tracker's grid (``[search] max_cells``,
+    finer where the model's parts are thin in the images: :func:`~torchtrack.search.search_cells`),
+    with the scorer of half the cells, which checks what the model leaves unexplained, and the visual
+    hull where at least three cameras see a silhouette."""
 
     def __init__(self, tracker, images) -> None:
         self.tracker, self.images = tracker, images
@@ -43,7 +44,7 @@ class FrameViews:
         from torchtrack.search import SilhouetteScorer
 
         if source not in self._coarse:
-            t, S = self.tracker, self.tracker.config.search
+            t, S = self.tracker, self.tracker.search_settings
             self._coarse[source] = SilhouetteScorer(
                 t.model, t.cameras, self._root(source), t.frame_silhouettes(self.images, source),
                 max_cells=max(8, S.max_cells // 2), seed=S.seed, coarse=False)
@@ -54,7 +55,7 @@ class FrameViews:
         from torchtrack.search import SilhouetteScorer
 
         if source not in self._scorer:
-            t, S = self.tracker, self.tracker.config.search
+            t, S = self.tracker, self.tracker.search_settings
             self._scorer[source] = SilhouetteScorer(
                 t.model, t.cameras, self._root(source), t.frame_silhouettes(self.images, source),
                 max_cells=S.max_cells, seed=S.seed, coarse=self.coarse(source))
@@ -68,7 +69,7 @@ class FrameViews:
         if source not in self._hull:
             t = self.tracker
             self._hull[source] = frame_hull(t.model, t.cameras, self._root(source),
-                                            t.frame_silhouettes(self.images, source), t.config.search,
+                                            t.frame_silhouettes(self.images, source), t.search_settings,
                                             int(self.scorer(source).has_view.sum()))
         return self._hull[source]
 
@@ -149,7 +150,7 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     """
     from torchtrack.search import limb_dofs, part_tree, reacquire_part
 
-    S = tracker.config.search
+    S = tracker.search_settings
     D = tracker.model.n_dof
     parent, _ = part_tree(tracker.model)
     names = tracker.model.part_names
@@ -275,7 +276,7 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
     """
     from torchtrack.search import limb_dofs, limb_roots
 
-    S = tracker.config.search
+    S = tracker.search_settings
     events: list[list[dict]] = [[] for _ in status]
     if S.unexplained >= 1.0:
         return state, events
@@ -342,7 +343,7 @@ def manage_hypotheses(tracker, state: EKFState, log_w: torch.Tensor, group: torc
     from torchtrack.search import limb_dofs, part_tree
     from torchtrack.tracker import TrackState
 
-    H, S = tracker.config.hypotheses, tracker.config.search
+    H, S = tracker.config.hypotheses, tracker.search_settings
     B, D = state.u.shape[0], tracker.model.n_dof
     score = torch.full((B,), float("nan"), dtype=torch.float64)
     distinct, copies = distinct_rows(state, TrackState(), None, group)  # a copy's score is its original's

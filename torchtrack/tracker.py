@@ -35,6 +35,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import math
 import time
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
@@ -104,13 +105,11 @@ def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
 
 def _pose_prior(model) -> tuple[torch.Tensor, torch.Tensor]:
     """The joints the pose prior (``[filter] pose_prior_std``) holds, (J,) indices into q: the revolute
-    joints but the root parts' own (a free root's yaw must turn freely), and their rest values (J,):
-    0 clamped to the limits."""
-    from torchtrack.search import part_tree
-
-    parent, own = part_tree(model)
-    root_own = {j for p in range(len(parent)) if parent[p] < 0 for j in own[p]}
-    idx = [j for j in range(model.n_dof) if bool(model._dof_rev[j]) and j not in root_own]
+    joints with limits (a free root's yaw, continuous, must turn freely; its tilt and list are held
+    towards upright), and their rest values (J,): 0 clamped to the limits."""
+    lo, hi = model.lower.detach().cpu(), model.upper.detach().cpu()
+    idx = [j for j in range(model.n_dof)
+           if bool(model._dof_rev[j]) and math.isfinite(float(lo[j])) and math.isfinite(float(hi[j]))]  # fmt: skip
     joints = torch.tensor(idx, dtype=torch.long, device=model.device)
     rest = model.clamp(torch.zeros(model.n_dof, dtype=model.dtype, device=model.device))[joints]
     return joints, rest
@@ -342,6 +341,11 @@ class Tracker:
         self.search_damping = _per_batch(self.configs, "filter", "search_damping", like)
         self.prior_var = _per_batch(self.configs, "filter", "pose_prior_std", like, square=True)
         self._prior_joints, self._prior_mean = _pose_prior(model)
+        from torchtrack.search import search_cells
+
+        #: ``[search]`` with the scoring grid fine enough for this model in these cameras (:func:`search_cells`)
+        self.search_settings = dataclasses.replace(
+            self.config.search, max_cells=search_cells(model, self.cameras, self.config.search))
         a = self.config.appearance
         self._synthesize = functools.partial(
             synthesize_appearance, model, self.cameras, root=self.root, occluders=self.occluders,

@@ -45,7 +45,8 @@ from torchtrack.search.scorers import Backdrop, HullScorer, SilhouetteScorer
 
 __all__ = [
     "SilhouetteScorer", "HullScorer", "Backdrop", "SearchResult", "search_pose", "reacquire_part", "part_tree",
-    "limb_dofs", "limb_roots", "trunk_parts", "frame_hull", "frame_scorers", "find_start", "refine_pose",
+    "limb_dofs", "limb_roots", "trunk_parts", "search_cells", "frame_hull", "frame_scorers", "find_start",
+    "refine_pose",
 ]
 
 
@@ -496,6 +497,46 @@ def limb_roots(model) -> list[int]:
     parent, _ = part_tree(model)
     trunk = set(trunk_parts(model))
     return [c for c in range(len(parent)) if parent[c] in trunk and c not in trunk]
+
+
+def search_cells(model, cameras, settings) -> int:
+    """The scoring grid's longer side for ``model`` seen by ``cameras``: ``settings.max_cells``, or more
+    (up to four times) so that the thinnest part spans ``settings.cells_per_width`` cells.
+
+    A part's width is its mean diameter, ``2 sqrt(V / (pi L))`` for a mesh of volume ``V`` and length
+    ``L`` (its bounding box's longest side); it is seen at the median over the cameras of ``f / depth``
+    pixels per metre, the depth from each camera to the point nearest all their optical axes.
+    """
+    base = int(settings.max_cells)
+    if settings.cells_per_width <= 0 or not model.part_names or len(cameras) == 0:
+        return base
+    widths = []
+    for name in model.part_names:
+        mesh = model.part_meshes[name]
+        length = float(np.max(mesh.extents))
+        volume = abs(float(mesh.volume)) if mesh.is_volume else 0.0
+        if length > 0 and volume > 0:
+            widths.append(2.0 * math.sqrt(volume / (math.pi * length)))
+    if not widths:
+        return base
+    cams = cameras.to(dtype=torch.float64, device="cpu")
+    R, t = cams.R, cams.t
+    centres = -(R.transpose(1, 2) @ t[:, :, None])[:, :, 0]
+    axes = R[:, 2, :]  # each camera's optical axis in the world
+    proj = torch.eye(3, dtype=torch.float64) - axes[:, :, None] * axes[:, None, :]
+    A, b = proj.sum(0), (proj @ centres[:, :, None]).sum(0)
+    if len(cams) < 2 or float(torch.linalg.matrix_rank(A)) < 3:
+        return base
+    point = torch.linalg.solve(A, b)[:, 0]
+    depth = ((point - centres) * axes).sum(-1)
+    f = cams.K[:, 0, 0]
+    ok = depth > 0
+    if not bool(ok.any()):
+        return base
+    px_per_m = float(torch.median(f[ok] / depth[ok]))
+    cell_px = min(widths) * px_per_m / float(settings.cells_per_width)
+    longest = max(max(int(w), int(h)) for w, h in cams.sizes.tolist())
+    return int(min(4 * base, max(base, math.ceil(longest / max(cell_px, 1e-9)))))
 
 
 def frame_hull(model, cameras, root, silhouettes, settings, views: int) -> HullScorer | None:
