@@ -117,7 +117,7 @@ class FilterSettings:
     huber: float = field(default=1.5, metadata=_range(0.0, 100.0))
     common_offset_std_px: float = field(default=0.5, metadata=_range(0.0, 100.0))
     search_damping: float = field(default=0.3, metadata=_range(0.0, 1e3))
-    pose_prior_std: float = field(default=0.0, metadata=_range(0.0, 100.0))
+    pose_prior_std: float = field(default=0.5, metadata=_range(0.0, 100.0))
 
 
 @dataclass(frozen=True)
