@@ -31,17 +31,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchtrack.errors import SessionError
 from torchtrack.synth.mocap import (
     _head_frames,
     _interp,
     _track_arm,
     _unit,
     _window,
+    clean_stretch,
     default_mocap_path,
-    fill_gaps,
-    longest_clean,
     read_c3d,
+    serve_peak,
     solve_arms,
     solve_neck,
     thorax_frames,
@@ -133,21 +132,10 @@ def full_body_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0
     del seed
     path = default_mocap_path() if path is None else Path(path)
     labels, xyz, rate = read_c3d(path)
-    missing = [n for n in FULL_BODY_MARKERS if n not in labels]
-    if missing:
-        raise SessionError(path, f"markers {missing} missing")
-    xyz = fill_gaps(xyz)
-    m_all = {n: xyz[:, labels.index(n)] for n in labels}
-    ok = np.all([~np.isnan(m_all[n]).any(1) for n in FULL_BODY_MARKERS], axis=0)
-    a, b = longest_clean(ok)
-    if b - a < 10:
-        raise SessionError(path, "no clean stretch of at least 10 frames")
-    m = {n: v[a:b] for n, v in m_all.items()}
-    n_src = b - a
+    m, a = clean_stretch(path, labels, xyz, FULL_BODY_MARKERS)
+    n_src = len(m["LASI"])
     n_frames = int(min(n_frames, np.floor((n_src - 1) * fps / rate) + 1))
-    wr = 0.5 * (m["RWRA"] + m["RWRB"])
-    speed = np.linalg.norm(np.diff(wr, axis=0), axis=1) * rate
-    peak = int(np.argmax(speed))
+    peak, speed = serve_peak(m, rate)
     s = _window(n_src, n_frames, rate, fps, peak)
     n0 = max(1, int(round(0.5 * rate)))
 

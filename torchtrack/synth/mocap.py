@@ -30,7 +30,10 @@ import torch
 from torchtrack.errors import SessionError
 from torchtrack.synth.protocols import Motion
 
-__all__ = ["default_mocap_path", "read_c3d", "fill_gaps", "longest_clean", "thorax_frames", "tennis_serve"]
+__all__ = [
+    "default_mocap_path", "read_c3d", "fill_gaps", "longest_clean", "clean_stretch", "serve_peak", "thorax_frames",
+    "solve_arms", "solve_neck", "tennis_serve",
+]
 
 _PREFIX = "Derrick:"
 
@@ -469,6 +472,32 @@ def _torso_link(model) -> int:
     return names.index("torso") if "torso" in names else 0
 
 
+def clean_stretch(path, labels: list[str], xyz: np.ndarray, need) -> tuple[dict[str, np.ndarray], int]:
+    """The markers over the clip's longest stretch where every marker of ``need`` is present (short
+    gaps filled first): (name -> (F, 3), the stretch's first frame in the clip).
+
+    Raises:
+        SessionError: a marker of ``need`` missing from the clip, or no clean stretch of 10 frames.
+    """
+    missing = [n for n in need if n not in labels]
+    if missing:
+        raise SessionError(path, f"markers {missing} missing")
+    xyz = fill_gaps(xyz)
+    m_all = {n: xyz[:, labels.index(n)] for n in labels}
+    ok = np.all([~np.isnan(m_all[n]).any(1) for n in need], axis=0)
+    a, b = longest_clean(ok)
+    if b - a < 10:
+        raise SessionError(path, "no clean stretch of at least 10 frames")
+    return {n: v[a:b] for n, v in m_all.items()}, a
+
+
+def serve_peak(m: dict[str, np.ndarray], rate: float) -> tuple[int, np.ndarray]:
+    """The frame of the right wrist's fastest motion (the serve) and the wrist speeds (F - 1,), m/s."""
+    wr = 0.5 * (m["RWRA"] + m["RWRB"])
+    speed = np.linalg.norm(np.diff(wr, axis=0), axis=1) * rate
+    return int(np.argmax(speed)), speed
+
+
 def _window(n_src: int, n_out: int, rate: float, fps: float, peak: int) -> np.ndarray:
     """Source-frame times (fractional indices) of an output window placed around ``peak``."""
     span = (n_out - 1) * rate / fps
@@ -514,20 +543,9 @@ def tennis_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0, *
         "RBHD",
     ]
     left_need = ["LSHO", "LELB", "LWRA", "LWRB", "LFIN"]
-    missing = [n for n in need if n not in labels]
-    if missing:
-        raise SessionError(path, f"markers {missing} missing")
-    xyz = fill_gaps(xyz)
-    m_all = {n: xyz[:, labels.index(n)] for n in labels}
-    ok = np.all([~np.isnan(m_all[n]).any(1) for n in need], axis=0)
-    a, b = longest_clean(ok)
-    if b - a < 10:
-        raise SessionError(path, "no clean stretch of at least 10 frames")
-    m = {n: v[a:b] for n, v in m_all.items()}
-    n_src = b - a
-    wr = 0.5 * (m["RWRA"] + m["RWRB"])
-    speed = np.linalg.norm(np.diff(wr, axis=0), axis=1) * rate
-    peak = int(np.argmax(speed))
+    m, a = clean_stretch(path, labels, xyz, need)
+    n_src = len(m[need[0]])
+    peak, speed = serve_peak(m, rate)
     s = _window(n_src, n_frames, rate, fps, peak)
     R_th, _ = thorax_frames(m)
     R_hd = _head_frames(m)
