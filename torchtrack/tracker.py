@@ -491,6 +491,12 @@ class Tracker:
             lower=self.model.lower, upper=self.model.upper, huber=self.huber, group_var=self.offset_var,
             search_damping=self.search_damping,
         )
+        # the verdicts (lost, gated, NIS) and the logs see the image's rows only, not the pose prior's
+        M = last[-1].rows[0].shape[1]
+        if update.used.shape[1] > M:
+            used = update.used[:, :M]
+            update = dataclasses.replace(update, innovation=update.innovation[:, :M], gated=update.gated[:, :M],
+                                         nis=update.nis[:, :M], used=used, n_used=used.sum(1))
         return update, last[-1]
 
     # -- the loop ----------------------------------------------------------------------------------
