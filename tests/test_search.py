@@ -322,3 +322,37 @@ def test_search_grid_fine_enough_for_the_thinnest_part():
     assert search_cells(full, cams, off) == settings.max_cells
     wide = make_rig("ring4", (640, 480), target=target, extent=5.5, distance=3.0)  # a wide lens: a small body
     assert search_cells(full, wide, settings) == 4 * settings.max_cells
+
+
+def test_windowed_score_equals_the_whole_grid(monkeypatch):
+    """A limb drawn over a backdrop scores the same in the window around its samples as on the whole grid,
+    poses off the images' edges included."""
+    from torchtrack.assets import full_body_urdf
+    from torchtrack.model import BodyModel
+    from torchtrack.search import scorers
+    from torchtrack.search.scorers import Backdrop, SilhouetteScorer
+    from torchtrack.synth.rigs import make_rig
+
+    model = BodyModel.from_urdf(full_body_urdf(), node_budget=400, dtype=torch.float64)
+    cams = make_rig("ring4", (320, 240), target=(0.0, 0.0, 0.95), extent=2.6, distance=3.0)
+    sils = []
+    for c in range(len(cams)):
+        s = torch.zeros(240, 320, dtype=torch.bool)
+        s[30 + 10 * c: 210, 120 - 5 * c: 200] = True  # any silhouette: the scores are compared, not judged
+        sils.append(s)
+    scorer = SilhouetteScorer(model, cams, torch.eye(4, dtype=torch.float64), sils, max_cells=200, coarse=False)
+    arm = [model.part_names.index(n) for n in ("r_upper_arm", "r_forearm")]
+    others = [p for p in range(len(model.part_names)) if p not in arm]
+    gen = torch.Generator().manual_seed(0)
+    q = torch.zeros(64, model.n_dof, dtype=torch.float64)
+    J = list(model.joint_names)
+    for n in ("r_shoulder_flex", "r_shoulder_abd", "r_shoulder_rot", "r_elbow"):
+        q[:, J.index(n)] = torch.rand(64, generator=gen, dtype=torch.float64) * 2.5
+    q[:8, J.index("pelvis_tx")] = torch.linspace(-1.5, 1.5, 8, dtype=torch.float64)  # some at the edges
+    base = Backdrop(torch.zeros(model.n_dof, dtype=torch.float64), others)
+    monkeypatch.setattr(scorers, "WINDOW_FROM_CELLS", 10**6)
+    dense = scorer.score(q, arm, base)
+    monkeypatch.setattr(scorers, "WINDOW_FROM_CELLS", 0)
+    window = scorer.score(q, arm, base)
+    torch.testing.assert_close(window, dense, rtol=1e-6, atol=1e-6)
+    assert float(dense.std()) > 0.01  # the poses differ in score

@@ -50,6 +50,11 @@ def _sample_surface(mesh, spacing: float, rng: np.random.Generator, cap: int) ->
     return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
 
 
+#: :meth:`SilhouetteScorer.score` scores poses over a base in a window around them on grids whose longer
+#: side exceeds this many cells (on smaller grids the whole grid costs about as much as a window).
+WINDOW_FROM_CELLS = 160
+
+
 class SilhouetteScorer:
     """Scores many poses at once by their silhouettes' agreement with the observed ones.
 
@@ -103,7 +108,9 @@ class SilhouetteScorer:
             for c in range(C)
         ])
         outside_cost = torch.as_tensor(1.0 + np.minimum(dist, 40.0) / 4.0, dtype=torch.float32)
-        self._weight = torch.where(sil, -1.0, outside_cost)[self.has_view].flatten(1)  # (views, h*w)
+        weight = torch.where(sil, -1.0, outside_cost)
+        self._weight = weight[self.has_view].flatten(1)  # (views, h*w)
+        self._weight_grid = torch.where(self.has_view.view(C, 1, 1), weight, 0.0)  # (C, h, w), 0 without a view
         # dense surface samples: about two per cell at the nearest part's depth
         depth = (self.cameras.world_to_camera(self.root[None, :3, 3])[..., 2]).abs().min().item()
         f = float(self.cameras.K[:, 0, 0].min())
@@ -187,12 +194,70 @@ class SilhouetteScorer:
 
     def score(self, q: torch.Tensor, parts: list[int] | None = None, base=None, chunk: int = 256) -> torch.Tensor:
         """(N,) scores of poses ``q: (N, D)``, drawing ``parts`` (default all) over ``base`` (a
-        :class:`Backdrop`, or a (C, h, w) mask of this scorer's grid)."""
+        :class:`Backdrop`, or a (C, h, w) mask of this scorer's grid).
+
+        On a grid whose longer side exceeds :data:`WINDOW_FROM_CELLS`, poses drawn over a base are
+        scored in a window around their parts' samples (:meth:`_score_window`): the same score, at
+        the cost of the window rather than of the whole grid."""
         parts = list(range(len(self.model.part_names))) if parts is None else parts
         if isinstance(base, Backdrop):
             base = base.mask(self)
-        out = [self.score_masks(self.render(q[i:i + chunk], parts, base)) for i in range(0, q.shape[0], chunk)]
+        windowed = base is not None and max(self.h, self.w) > WINDOW_FROM_CELLS
+        def one(x):
+            return self._score_window(x, parts, base) if windowed else self.score_masks(self.render(x, parts, base))
+
+        out = [one(q[i:i + chunk]) for i in range(0, q.shape[0], chunk)]
         return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
+
+    def _score_window(self, q: torch.Tensor, parts: list[int], base: torch.Tensor) -> torch.Tensor:
+        """:meth:`score_masks` of :meth:`render` ``(q, parts, base)``, computed in a window per camera.
+
+        The rendered silhouette is ``(closing(cells) | base) & inside``, the disjoint union of
+        ``base & inside``, whose weighted sum is the same for every pose, and of
+        ``closing(cells) & ~base & inside``, which is empty two cells away from the parts' samples:
+        only the window of the samples' box, padded by two cells, is drawn and closed.
+        """
+        N, C = q.shape[0], len(self.cameras)
+        views = self.has_view
+        if not bool(views.any()):
+            return torch.zeros(N, dtype=torch.float64)
+        with torch.no_grad():
+            poses = self.model.link_poses(q, self.root)
+        proj = [self._project(q, p, poses) for p in parts]
+        big = 1 << 30
+        y_lo = torch.full((C,), big, dtype=torch.int64)
+        y_hi = torch.full((C,), -1, dtype=torch.int64)
+        x_lo, x_hi = y_lo.clone(), y_hi.clone()
+        for idx, ok in proj:
+            y, x = (idx // self.w).long(), (idx % self.w).long()
+            y_lo = torch.minimum(y_lo, torch.where(ok, y, big).transpose(0, 1).reshape(C, -1).amin(1))
+            y_hi = torch.maximum(y_hi, torch.where(ok, y, -1).transpose(0, 1).reshape(C, -1).amax(1))
+            x_lo = torch.minimum(x_lo, torch.where(ok, x, big).transpose(0, 1).reshape(C, -1).amin(1))
+            x_hi = torch.maximum(x_hi, torch.where(ok, x, -1).transpose(0, 1).reshape(C, -1).amax(1))
+        seen = y_hi >= 0
+        Hm = int(((y_hi - y_lo + 5) * seen).max().clamp(1, self.h))
+        Wm = int(((x_hi - x_lo + 5) * seen).max().clamp(1, self.w))
+        y0 = torch.where(seen, (y_lo - 2).clamp(0, self.h - Hm), torch.zeros_like(y_lo))
+        x0 = torch.where(seen, (x_lo - 2).clamp(0, self.w - Wm), torch.zeros_like(x_lo))
+        hw = Hm * Wm
+        out = torch.zeros(N * C * hw + 1, dtype=torch.bool)  # the last cell takes the samples off the window
+        offset = (torch.arange(N * C, dtype=torch.int64) * hw).view(N, C, 1)
+        for idx, ok in proj:
+            ly = (idx // self.w).long() - y0.view(1, C, 1)
+            lx = (idx % self.w).long() - x0.view(1, C, 1)
+            inwin = ok & (ly >= 0) & (ly < Hm) & (lx >= 0) & (lx < Wm)
+            out[torch.where(inwin, ly * Wm + lx + offset, N * C * hw)] = True
+        m = self._grow(self._grow(out[:-1].view(N, C, Hm, Wm), erode=False), erode=True)
+        rows = (y0.view(C, 1) + torch.arange(Hm).view(1, Hm)).view(C, Hm, 1)
+        cols = (x0.view(C, 1) + torch.arange(Wm).view(1, Wm)).view(C, 1, Wm)
+        cam = torch.arange(C).view(C, 1, 1)
+        free = (~base & self.inside)[cam, rows, cols]  # (C, Hm, Wm): cells the base does not draw
+        weight = self._weight_grid[cam, rows, cols] * free
+        total = torch.einsum("nchw,chw->nc", m.float(), weight)
+        fixed = ((base & self.inside).float() * self._weight_grid).flatten(1).sum(1)  # (C,)
+        total = total[:, views].double() + fixed[views].double()
+        area = self.area[views]
+        return ((area + total) / area.clamp_min(1)).mean(1)
 
     def unexplained(self, q: torch.Tensor) -> torch.Tensor:
         """(N, C) fraction of each camera's observed silhouette cells that the model at ``q: (N, D)``
