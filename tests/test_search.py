@@ -102,35 +102,42 @@ def test_hull_contains_the_model(twoarm):
 
 def test_hull_score_matches_a_set_of_voxels(twoarm):
     """The hull score against the obvious reference: every sample's voxel from its world position, each
-    voxel counted once through a Python set, the base's voxels weighing nothing."""
+    voxel counted once through a Python set (each sample off the grid at the full outside cost), the
+    base's voxels weighing nothing."""
     s = open_session(twoarm)
     model = s.load_model(node_budget=200)
     root = torch.as_tensor(s.root_pose(), dtype=torch.float32)
     hull = HullScorer(model, s.cameras, root, _silhouettes(s, 0))
     g = torch.Generator().manual_seed(3)
     q = torch.as_tensor(_truth(twoarm)[0], dtype=torch.float32) + 0.2 * torch.randn(5, model.n_dof, generator=g)
+    q[-1, 2], q[-1, 3] = 3.0, 2.8  # the right arm raised sideways and up, out of the hull's box
     parts = [3, 4]
     nx, ny, nz = hull.shape
     poses = model.link_poses(q, root).double()
     base = torch.zeros(len(hull.hull) + 1, dtype=torch.bool)
     base[torch.nonzero(hull.hull).flatten()[::3]] = True  # a backdrop explaining every third hull voxel
     weight = torch.where(base & torch.cat([hull.hull, torch.zeros(1, dtype=torch.bool)]), 0.0, hull._weight)
+    offs = []
     for use_base in (False, True):
         got = hull.score(q, parts, base if use_base else None, chunk=2)
         for n in range(len(q)):
-            voxels = set()
+            voxels, off = set(), 0
             for p in parts:
                 T = poses[n, int(model.part_link[p])]
                 X = hull.points[p].double() @ T[:3, :3].T + T[:3, 3]
                 ijk = torch.floor((X - hull.lo) / hull.voxel).long()
                 for i, j, k in ijk.tolist():
-                    inside = 0 <= i < nx and 0 <= j < ny and 0 <= k < nz
-                    voxels.add((i * ny + j) * nz + k if inside else nx * ny * nz)
+                    if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
+                        voxels.add((i * ny + j) * nz + k)
+                    else:
+                        off += 1
             w = weight if use_base else hull._weight
-            total = sum(float(w[v]) for v in voxels)
+            offs.append(off)
+            total = sum(float(w[v]) for v in voxels) + off * 6.0
             explained = float((base[:-1] & hull.hull).sum()) if use_base else 0.0
             want = (hull.size - explained + total) / hull.size
             assert float(got[n]) == pytest.approx(want, abs=2e-3), (use_base, n)
+    assert max(offs) > 20  # the raised arm's samples off the grid were counted
 
 
 def test_search_from_the_rest_pose_finds_the_arms(twoarm):

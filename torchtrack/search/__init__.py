@@ -155,7 +155,7 @@ def _bounds(model, dofs: list[int], q_ref: torch.Tensor):
     return lo, hi
 
 
-def _anneal(scorer, q_ref, dofs, parts, base, settings, gen, *, seeds=None, spread=None):
+def _anneal(scorer, q_ref, dofs, parts, base, settings, gen, *, seeds=None, spread=None, box=None):
     """Annealed search over the joints ``dofs`` of ``q_ref`` (D,), drawing ``parts`` over ``base``.
 
     Round 0 scores ``seeds`` ((S, D) full poses, their ``dofs`` taken) and fills the population with
@@ -168,6 +168,10 @@ def _anneal(scorer, q_ref, dofs, parts, base, settings, gen, *, seeds=None, spre
         of poses scored.
     """
     lo, hi = _bounds(scorer.model, dofs, q_ref)
+    if box is not None:  # narrower bounds of some joints: {joint: (lo, hi)}
+        for i, j in enumerate(dofs):
+            if j in box:
+                lo[i], hi[i] = max(float(lo[i]), box[j][0]), min(float(hi[i]), box[j][1])
     width = hi - lo
     N, E = settings.population * scorer.budget, min(settings.elite, settings.population)
     d = len(dofs)
@@ -339,7 +343,10 @@ def search_pose(scorer: SilhouetteScorer, settings, q_start: torch.Tensor | None
     evals = 0
     for t in trunk:  # a free-floating root, a bending trunk: their own joints first, every part drawn at the guess
         if own[t]:
-            pop, _, n = _anneal(broad, q, sorted(own[t]), list(range(P)), None, settings, gen, seeds=q[None])
+            seeds, box = q[None], None
+            if parent[t] < 0 and hull is not None:  # a free root: where the hull is, not anywhere in the room
+                seeds, box = _root_box(model, q, t, hull)
+            pop, _, n = _anneal(broad, q, sorted(own[t]), list(range(P)), None, settings, gen, seeds=seeds, box=box)
             q, evals = pop[0].clone(), evals + n
     found: list[int] = list(trunk)
     for p in limbs:  # first pass: each limb alone, over the parts found so far
@@ -476,6 +483,30 @@ def _centred_on(model, q: torch.Tensor, part: int, hull: HullScorer) -> torch.Te
     out = q.clone()
     out[pris] += step
     return model.clamp(out.to(model.lower)).detach().cpu().double()
+
+
+#: Margin of a free root's translation search around the visual hull's box, metres.
+ROOT_BOX_MARGIN_M = 0.3
+
+
+def _root_box(model, q: torch.Tensor, part: int, hull: HullScorer):
+    """Seeds (the guess and the guess moved over the hull's middle, (S, D)) and the bounds of the root's
+    prismatic joints ``{joint: (lo, hi)}`` that keep ``part`` over the hull's box (plus a margin)."""
+    moved = _centred_on(model, q, part, hull)
+    if moved is None:
+        return q[None], None
+    extent = torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
+    lk = int(model.part_link[part])
+    qq = moved.to(device=model.device, dtype=model.dtype)[None]
+    _, J = model.point_jacobian(qq, torch.tensor([lk]), torch.zeros(1, 3, dtype=model.dtype, device=model.device),
+                                hull.root)
+    J = J[0, 0].detach().cpu().double()
+    box = {}
+    for j in range(model.n_dof):
+        if not bool(model._dof_rev[j]) and float(J[:, j].abs().sum()) > 0:
+            half = 0.5 * float((J[:, j].abs() * extent).sum()) + ROOT_BOX_MARGIN_M
+            box[j] = (float(moved[j]) - half, float(moved[j]) + half)
+    return torch.stack([q, moved]), box
 
 
 def trunk_parts(model) -> list[int]:

@@ -371,7 +371,8 @@ class HullScorer:
         dist = ndimage.distance_transform_edt(~hull.numpy())
         outside = torch.as_tensor(1.0 + np.minimum(dist, 10.0) / 2.0, dtype=torch.float32).flatten()
         self._weight = torch.where(self.hull, -1.0, outside)
-        self._weight = torch.cat([self._weight, torch.zeros(1)])  # the last slot: samples off the grid
+        # the last slot: samples off the grid, which lies around the hull: outside it, at the full cost
+        self._weight = torch.cat([self._weight, torch.full((1,), 1.0 + 10.0 / 2.0)])
         self.points = [
             torch.as_tensor(_cached("volume", model.part_meshes[n], voxel, seed, 4000), dtype=model.dtype,
                             device=model.device)
@@ -419,7 +420,8 @@ class HullScorer:
             base = base.mask(self)
         if base is not None:
             w = torch.where(base & torch.cat([self.hull, torch.zeros(1, dtype=torch.bool)]), torch.zeros(()), w)
-        # each voxel counted once: the first sample in it, found on a grid of a few candidates' voxels that
+        # each voxel counted once (but the samples off the grid, each at the full cost of the outside): the
+        # first sample in it, found on a grid of a few candidates' voxels that
         # holds the lowest sample index of each (kept between calls, a fresh one costs its page faults, and
         # only the cells written are reset), so the cost grows with the samples, not with the voxels
         w = w.double()
@@ -427,6 +429,7 @@ class HullScorer:
         if self._first is None or self._first.shape != (rows, len(w)):
             self._first = torch.full((rows, len(w)), _NO_SAMPLE, dtype=torch.int32)
         out = []
+        off_grid = len(w) - 1
         for i in range(0, q.shape[0], chunk):
             idx = self._voxels(q[i:i + chunk], parts).long()
             order = torch.arange(idx.shape[1], dtype=torch.int32).expand(min(rows, len(idx)), -1)
@@ -434,7 +437,8 @@ class HullScorer:
                 part = idx[j:j + rows]
                 seen = order[: len(part)]
                 grid = self._first[: len(part)].scatter_reduce_(1, part, seen, "amin")
-                first = grid.gather(1, part) == seen
+                # each sample off the grid counts: they fill voxels of their own outside the box
+                first = (grid.gather(1, part) == seen) | (part == off_grid)
                 out.append((w[part] * first).sum(1))
                 grid.scatter_(1, part, _NO_SAMPLE)
         base_explained = 0.0 if base is None else float((base[:-1] & self.hull).sum())
