@@ -363,3 +363,40 @@ def test_windowed_score_equals_the_whole_grid(monkeypatch):
     window = scorer.score(q, arm, base)
     torch.testing.assert_close(window, dense, rtol=1e-6, atol=1e-6)
     assert float(dense.std()) > 0.01  # the poses differ in score
+
+
+def test_a_free_root_is_searched_over_the_visual_hull():
+    """The free root's start: the guess moved over the middle of the hull's box (its height kept), and
+    translation bounds that keep the pelvis over the box; a fixed root has none."""
+    from torchtrack.assets import full_body_urdf, upper_body_urdf
+    from torchtrack.model import BodyModel
+    from torchtrack.search import _centred_on, _root_box
+    from torchtrack.synth.rigs import make_rig
+
+    model = BodyModel.from_urdf(full_body_urdf(), node_budget=400, dtype=torch.float64)
+    cams = make_rig("ring4", (320, 240), target=(1.0, -0.5, 0.95), extent=2.6, distance=3.0)
+    sils = []
+    for c in range(len(cams)):  # a box-shaped subject 1 m off the floor origin, seen by every camera
+        X = torch.tensor([[x, y, z] for x in (0.8, 1.2) for y in (-0.7, -0.3) for z in (0.0, 1.8)], dtype=torch.float64)
+        uv = cams.subset([c]).project(X)[0]
+        lo, hi = uv.min(0).values.floor().long(), uv.max(0).values.ceil().long()
+        s = torch.zeros(240, 320, dtype=torch.bool)
+        s[lo[1]:hi[1], lo[0]:hi[0]] = True
+        sils.append(s)
+    hull = HullScorer(model, cams, torch.eye(4, dtype=torch.float64), sils)
+    q = torch.zeros(model.n_dof, dtype=torch.float64)
+    moved = _centred_on(model, q, 0, hull)
+    middle = hull.lo + 0.5 * torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
+    pelvis = model.link_poses(moved[None])[0, model.link_index("pelvis"), :3, 3]
+    torch.testing.assert_close(pelvis[:2], middle[:2], atol=1e-6, rtol=0)
+    assert float(pelvis[2]) == pytest.approx(0.925)  # standing height kept
+    assert 0.9 < float(middle[0]) < 1.1 and -0.6 < float(middle[1]) < -0.4  # the box is where the subject is
+    seeds, box = _root_box(model, q, 0, hull)
+    assert torch.equal(seeds[0], q) and torch.equal(seeds[1], moved)
+    J = list(model.joint_names)
+    lo, hi = box[J.index("pelvis_tx")]
+    extent = torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
+    assert lo < float(moved[J.index("pelvis_tx")]) < hi
+    assert hi - lo == pytest.approx(float(extent[0]) + 0.6)  # the box's width and the margin, not the room's 10 m
+    upper = BodyModel.from_urdf(upper_body_urdf(), node_budget=400, dtype=torch.float64)
+    assert _centred_on(upper, torch.zeros(upper.n_dof, dtype=torch.float64), 0, hull) is None

@@ -464,24 +464,28 @@ def reacquire_part(scorer: SilhouetteScorer, settings, q: torch.Tensor, part: in
 TRUNK_SPREAD = 0.05
 
 
-def _centred_on(model, q: torch.Tensor, part: int, hull: HullScorer) -> torch.Tensor | None:
-    """``q`` (D,) with the root's prismatic joints moved so that ``part``'s link origin is over the middle
-    of the hull's box (its height kept), or None when no prismatic joint moves it."""
+def _root_translation(model, q: torch.Tensor, part: int, hull: HullScorer):
+    """``part``'s link origin at ``q`` (3,) in the world and the prismatic joints that move it, with their
+    (3, J) world axes there (empty when none does)."""
     lk = int(model.part_link[part])
     qq = q.to(device=model.device, dtype=model.dtype)[None]
     x, J = model.point_jacobian(qq, torch.tensor([lk]), torch.zeros(1, 3, dtype=model.dtype, device=model.device),
                                 hull.root)
-    J = J[0, 0]  # (3, D): the link origin's Jacobian
+    J = J[0, 0].detach().cpu().double()  # (3, D): the link origin's Jacobian
     pris = [j for j in range(model.n_dof) if not bool(model._dof_rev[j]) and float(J[:, j].abs().sum()) > 0]
+    return x[0, 0].detach().cpu().double(), pris, J[:, pris]
+
+
+def _centred_on(model, q: torch.Tensor, part: int, hull: HullScorer) -> torch.Tensor | None:
+    """``q`` (D,) with the root's prismatic joints moved so that ``part``'s link origin is over the middle
+    of the hull's box (its height kept), or None when no prismatic joint moves it."""
+    x, pris, A = _root_translation(model, q, part, hull)
     if not pris:
         return None
-    box = hull.lo + 0.5 * torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
-    delta = (box - x[0, 0].detach().cpu().double())
+    delta = hull.lo + 0.5 * torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel - x
     delta[2] = 0.0
-    A = J[:, pris].detach().cpu().double()
-    step = torch.linalg.lstsq(A, delta[:, None]).solution[:, 0]
     out = q.clone()
-    out[pris] += step
+    out[pris] += torch.linalg.lstsq(A, delta[:, None]).solution[:, 0]
     return model.clamp(out.to(model.lower)).detach().cpu().double()
 
 
@@ -496,16 +500,11 @@ def _root_box(model, q: torch.Tensor, part: int, hull: HullScorer):
     if moved is None:
         return q[None], None
     extent = torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
-    lk = int(model.part_link[part])
-    qq = moved.to(device=model.device, dtype=model.dtype)[None]
-    _, J = model.point_jacobian(qq, torch.tensor([lk]), torch.zeros(1, 3, dtype=model.dtype, device=model.device),
-                                hull.root)
-    J = J[0, 0].detach().cpu().double()
+    _, pris, A = _root_translation(model, moved, part, hull)
     box = {}
-    for j in range(model.n_dof):
-        if not bool(model._dof_rev[j]) and float(J[:, j].abs().sum()) > 0:
-            half = 0.5 * float((J[:, j].abs() * extent).sum()) + ROOT_BOX_MARGIN_M
-            box[j] = (float(moved[j]) - half, float(moved[j]) + half)
+    for i, j in enumerate(pris):
+        half = 0.5 * float((A[:, i].abs() * extent).sum()) + ROOT_BOX_MARGIN_M
+        box[j] = (float(moved[j]) - half, float(moved[j]) + half)
     return torch.stack([q, moved]), box
 
 
