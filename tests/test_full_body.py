@@ -133,21 +133,20 @@ def test_walk_plants_its_feet_and_turns_more_than_half_a_turn(body):
     np.testing.assert_allclose(np.degrees(ang["r_hip_flex"]), [20.0, -10.0], atol=1e-9)
     np.testing.assert_allclose(np.degrees(ang["l_hip_flex"]), [-10.0, 20.0], atol=1e-9)
     # the carrying foot's contact (the lowest of its heel, ball and toe) stays where it is on the floor
-    from torchtrack.synth.walk import ANKLE_TO_SOLE, BALL_X
+    from torchtrack.synth.walk import contact_points
 
-    T = body.link_poses(torch.as_tensor(motion.q)).numpy()
-    names = list(body.link_names)
+    pts_all = contact_points(body, motion.q)
     phase = np.mod(np.arange(150) / motion.fps / 1.1, 1.0)
     carry = np.where((phase >= 0.06) & (phase < 0.56), "r", "l")
     slide = []
     for k in range(1, 150):
         if carry[k] != carry[k - 1]:
             continue
-        s = carry[k]
-        foot = T[:, names.index(f"{s}_foot")]
-        pts = np.stack([T[:, names.index(f"{s}_heel"), :3, 3], T[:, names.index(f"{s}_toe"), :3, 3],
-                        foot[:, :3, 3] + foot[:, :3, :3] @ np.array([BALL_X, 0.0, -ANKLE_TO_SOLE])], axis=1)
+        pts = pts_all[carry[k]]
         c = int(np.argmin(pts[k - 1, :, 2]))
         assert abs(pts[k - 1, c, 2]) < 1e-6  # on the floor
         slide.append(np.linalg.norm(pts[k, c, :2] - pts[k - 1, c, :2]))
     assert len(slide) > 100 and max(slide) < 1e-6
+    # the ball lies on the sole, between the ankle and the toe, at rest
+    rest = contact_points(body, np.zeros((1, body.n_dof)))["r"][0]
+    assert abs(rest[1, 2]) < 1e-9 and 0.1 < rest[1, 0] < rest[2, 0]

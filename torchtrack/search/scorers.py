@@ -369,10 +369,10 @@ class HullScorer:
         self.hull = hull.flatten()
         self.size = float(self.hull.sum())
         dist = ndimage.distance_transform_edt(~hull.numpy())
-        outside = torch.as_tensor(1.0 + np.minimum(dist, 10.0) / 2.0, dtype=torch.float32).flatten()
+        outside = torch.as_tensor(1.0 + np.minimum(dist, _HULL_FAR) / 2.0, dtype=torch.float32).flatten()
         self._weight = torch.where(self.hull, -1.0, outside)
         # the last slot: samples off the grid, which lies around the hull: outside it, at the full cost
-        self._weight = torch.cat([self._weight, torch.full((1,), 1.0 + 10.0 / 2.0)])
+        self._weight = torch.cat([self._weight, torch.full((1,), 1.0 + _HULL_FAR / 2.0)])
         self.points = [
             torch.as_tensor(_cached("volume", model.part_meshes[n], voxel, seed, 4000), dtype=model.dtype,
                             device=model.device)
@@ -446,6 +446,7 @@ class HullScorer:
         return (self.size - base_explained + total) / max(self.size, 1.0)
 
 
+_HULL_FAR = 10.0  # voxels: beyond this distance from the hull a sample costs no more (1 + 10 / 2)
 _NO_SAMPLE = 2**31 - 1  # a voxel of HullScorer's grid that no sample has reached
 
 

@@ -37,6 +37,7 @@ from torchtrack.synth.mocap import (
     _track_arm,
     _unit,
     _window,
+    arm_directions,
     clean_stretch,
     default_mocap_path,
     read_c3d,
@@ -200,21 +201,11 @@ def full_body_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0
     finite = np.isfinite(lo) & np.isfinite(hi)
     out[:, finite] = np.clip(out[:, finite], lo[finite], hi[finite])
 
-    # arms and neck in the model's torso frame (the markers' thorax frame turned by R_ref)
-    def torso_local(v: np.ndarray) -> np.ndarray:
-        return np.einsum("ij,fkj,fk->fi", R_ref, R_th, v)
-
-    up = np.array([0.0, 0.0, 1.0])
-    directions = {}
-    for sd in "rl":
-        S_ = np.einsum("fji,fj->fi", R_th, m[f"{sd.upper()}SHO"]) - 0.04 * up
-        S_ = np.einsum("ij,fj->fi", R_ref, S_)
-        E = torso_local(m[f"{sd.upper()}ELB"])
-        W = torso_local(0.5 * (m[f"{sd.upper()}WRA"] + m[f"{sd.upper()}WRB"]))
-        F = torso_local(m[f"{sd.upper()}FIN"])
-        directions[sd] = (_interp(_unit(E - S_), s), _interp(_unit(W - E), s), _interp(_unit(F - W), s))
+    # arms and neck in the model's torso frame: the markers' thorax frame turned by R_ref
+    thorax = arm_directions(m, R_th, s, "rl")
+    directions = {sd: tuple(_unit(d @ R_ref.T) for d in v) for sd, v in thorax.items()}
     arm_q = np.zeros_like(out)
-    res_arm = solve_arms(model, {sd: tuple(_unit(d) for d in v) for sd, v in directions.items()}, arm_q)
+    res_arm = solve_arms(model, directions, arm_q)
     arm_cols = [J[f"{sd}_{x}"] for sd in "rl" for x in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow")]
     out[:, arm_cols] = arm_q[:, arm_cols]
     pron = _pronation(model, m, R_th, R_ref, s, out)

@@ -32,7 +32,7 @@ from torchtrack.synth.protocols import Motion
 
 __all__ = [
     "default_mocap_path", "read_c3d", "fill_gaps", "longest_clean", "clean_stretch", "serve_peak", "thorax_frames",
-    "solve_arms", "solve_neck", "tennis_serve",
+    "arm_directions", "solve_arms", "solve_neck", "tennis_serve",
 ]
 
 _PREFIX = "Derrick:"
@@ -385,6 +385,24 @@ def _solve_arm(model, links, lpts, tg, dofs, du, df, side, lo, hi) -> np.ndarray
     return out
 
 
+def arm_directions(m: dict[str, np.ndarray], R_th: np.ndarray, s: np.ndarray, sides) -> dict[str, tuple]:
+    """Per side, the upper-arm, forearm and hand directions in the thorax frame ``R_th`` (F, 3, 3) from the
+    shoulder (4 cm below the acromion marker), elbow, wrist-bar and finger markers, at the clip's
+    fractional frames ``s`` (each (S, 3), interpolated: not exactly unit)."""
+    def local(name: str) -> np.ndarray:  # markers in the thorax frame
+        return np.einsum("fji,fj->fi", R_th, m[name])
+
+    up = np.array([0.0, 0.0, 1.0])
+    out = {}
+    for sd in sides:
+        S = local(f"{sd.upper()}SHO") - 0.04 * up  # joint centre below the acromion marker
+        E = local(f"{sd.upper()}ELB")
+        W = 0.5 * (local(f"{sd.upper()}WRA") + local(f"{sd.upper()}WRB"))
+        F = local(f"{sd.upper()}FIN")
+        out[sd] = (_interp(_unit(E - S), s), _interp(_unit(W - E), s), _interp(_unit(F - W), s))
+    return out
+
+
 def solve_arms(model, directions: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], out: np.ndarray) -> np.ndarray:
     """Fit the arms to segment directions in the torso frame, writing their joints into ``out``.
 
@@ -556,18 +574,7 @@ def tennis_serve(model, n_frames: int = 150, fps: float = 50.0, seed: int = 0, *
     R_ref = Rotation.from_matrix(R_rel[:n0]).mean().as_matrix()
     use_left = all(n in m for n in left_need) and not any(np.isnan(m[n]).any() for n in left_need)
 
-    def local(name: str) -> np.ndarray:  # markers in the thorax frame
-        return np.einsum("fji,fj->fi", R_th, m[name])
-
-    sides = ["r"] + (["l"] if use_left else [])
-    pts = {}
-    for sd in sides:
-        up = np.array([0.0, 0.0, 1.0])
-        S = local(f"{sd.upper()}SHO") - 0.04 * up  # joint centre below the acromion marker
-        E = local(f"{sd.upper()}ELB")
-        W = 0.5 * (local(f"{sd.upper()}WRA") + local(f"{sd.upper()}WRB"))
-        F = local(f"{sd.upper()}FIN")
-        pts[sd] = (_interp(_unit(E - S), s), _interp(_unit(W - E), s), _interp(_unit(F - W), s))
+    pts = arm_directions(m, R_th, s, ["r"] + (["l"] if use_left else []))
     D_head = _interp(np.einsum("fij,kj->fik", R_rel, R_ref), s)  # rotation since neutral
 
     names = list(model.joint_names)

@@ -118,25 +118,14 @@ def make_rig(
         names += ["front", "side", "top"]
         eyes += [c + [distance, 0, 0], c + [0, -distance, 0], c + [0, 0, distance]]
         ups += [[0, 0, 1], [0, 0, 1], [1, 0, 0]]  # top view: the subject's front is image-up
-    if sname == "ring4":
-        el = np.radians(15.0)
-        for nm, az in (
-            ("front_right", -45.0),
-            ("back_right", -135.0),
-            ("back_left", 135.0),
-            ("front_left", 45.0),
-        ):
-            a = np.radians(az)
-            names.append(nm)
-            eyes.append(c + distance * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]))
-            ups.append([0, 0, 1])
-    if sname == "ring8":
-        el = np.radians(15.0)
-        for k in range(8):
-            a = np.radians(45.0 * k)
-            names.append(f"cam{k * 45:03d}")
-            eyes.append(c + distance * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]))
-            ups.append([0, 0, 1])
+    ring = {"ring4": [("front_right", -45.0), ("back_right", -135.0), ("back_left", 135.0), ("front_left", 45.0)],
+            "ring8": [(f"cam{k * 45:03d}", 45.0 * k) for k in range(8)]}.get(sname, [])
+    el = np.radians(15.0)  # a ring's cameras are raised by 15 degrees
+    for nm, az in ring:
+        a = np.radians(az)
+        names.append(nm)
+        eyes.append(c + distance * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)]))
+        ups.append([0, 0, 1])
     targets = [c] * len(names)
     if sname == "degenerate4":
         eye, look = _forearm_eye(c, distance)

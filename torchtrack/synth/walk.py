@@ -33,14 +33,14 @@ import torch
 
 from torchtrack.synth.protocols import Motion
 
-__all__ = ["walk", "gait_angles", "CYCLE_S", "TURN_RATE"]
+__all__ = ["walk", "gait_angles", "contact_points", "CYCLE_S", "TURN_RATE", "BALL_FRACTION"]
 
 #: Duration of one gait cycle (a cadence of 109 steps per minute).
 CYCLE_S = 1.1
 #: Pelvis yaw rate of the circle walked, rad/s.
 TURN_RATE = 1.4
-BALL_X = 0.14  # the ball of the foot (metatarsal heads), forward of the ankle, metres
-ANKLE_TO_SOLE = 0.075  # the full body's ankle height
+#: The ball of the foot (metatarsal heads), as a fraction of the way from the ankle to the toe tip.
+BALL_FRACTION = 0.68
 
 # (percent of the gait cycle, degrees) through which the periodic splines pass (see the module notes)
 _HIP = [(0, 20), (15, 17), (50, -10), (62, 0), (73, 15), (87, 25), (100, 20)]
@@ -81,12 +81,28 @@ def gait_angles(phase: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+def contact_points(model, q: np.ndarray) -> dict[str, np.ndarray]:
+    """Per side ("r", "l"), the world positions (F, 3, 3) of the foot's heel, ball and toe landmarks at
+    ``q`` (F, D), the root at the floor origin. The ball (where the foot rolls in terminal stance) lies
+    :data:`BALL_FRACTION` of the way from the ankle to the toe tip, on the sole: the floor at rest."""
+    lnames = list(model.link_names)
+    rest = model.link_poses(torch.zeros(1, model.n_dof, dtype=model.dtype))[0].detach().cpu().double().numpy()
+    T = model.link_poses(torch.as_tensor(q, dtype=model.dtype)).detach().cpu().double().numpy()
+    out = {}
+    for s in "rl":
+        f, toe = lnames.index(f"{s}_foot"), lnames.index(f"{s}_toe")
+        toe_local = rest[f, :3, :3].T @ (rest[toe, :3, 3] - rest[f, :3, 3])
+        ball_local = np.array([BALL_FRACTION * toe_local[0], 0.0, -rest[f, 2, 3]])  # the sole: z = 0 at rest
+        ball = T[:, f, :3, 3] + T[:, f, :3, :3] @ ball_local
+        out[s] = np.stack([T[:, lnames.index(f"{s}_heel"), :3, 3], ball, T[:, toe, :3, 3]], axis=1)
+    return out
+
+
 def walk(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Motion:
     """The ``walk`` protocol: normal gait on a circle (see the module notes); ``seed`` shifts the
     starting phase of the gait cycle."""
     names = list(model.joint_names)
     J = {n: i for i, n in enumerate(names)}
-    lnames = list(model.link_names)
     t = np.arange(n_frames) / float(fps)
     phase = t / CYCLE_S + (np.random.default_rng(seed).uniform() if seed else 0.0)
     ang = gait_angles(phase)
@@ -100,13 +116,7 @@ def walk(model, n_frames: int = 150, fps: float = 30.0, seed: int = 0) -> Motion
     fin = np.isfinite(lo) & np.isfinite(hi)
     q[:, fin] = np.clip(q[:, fin], lo[fin], hi[fin])
     # the pelvis's position: the carrying foot stays planted, its lowest point on the floor
-    T = model.link_poses(torch.as_tensor(q, dtype=model.dtype)).detach().cpu().double().numpy()
-    pts = {}
-    for s in "rl":  # heel, ball (where the foot rolls in terminal stance) and toe, the root at the floor origin
-        foot = T[:, lnames.index(f"{s}_foot")]
-        heel, toe = T[:, lnames.index(f"{s}_heel"), :3, 3], T[:, lnames.index(f"{s}_toe"), :3, 3]
-        ball = foot[:, :3, 3] + foot[:, :3, :3] @ np.array([BALL_X, 0.0, -ANKLE_TO_SOLE])
-        pts[s] = np.stack([heel, ball, toe], axis=1)  # (F, 3, 3)
+    pts = contact_points(model, q)
     own = {"r": np.mod(phase, 1.0), "l": np.mod(phase - 0.5, 1.0)}
     carry = np.where((own["r"] >= 0.06) & (own["r"] < 0.56), 0, 1)  # each foot carries half the cycle
     pos = np.zeros((n_frames, 3))
