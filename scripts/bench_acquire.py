@@ -25,15 +25,22 @@ import numpy as np
 import torch
 
 
+def subject_asset(protocol: str):
+    """The asset a synthetic protocol renders (the subject's own model)."""
+    from torchtrack.synth.generate import _asset
+    from torchtrack.synth.protocols import protocol_model
+
+    return _asset(protocol_model(protocol))
+
+
 def subject_dimensions(session) -> dict[str, dict[str, float]]:
     """Segment lengths and station radii (mm) of the subject a synthetic session rendered."""
     from torchtrack.acquire.shape import _station_radii, shape_space
-    from torchtrack.assets import upper_body_urdf
     from torchtrack.model import BodyModel
     from torchtrack.synth.render import deform_mesh
 
     syn = session.extra["synthetic"]
-    asset = BodyModel.from_urdf(upper_body_urdf(), dtype=torch.float64)
+    asset = BodyModel.from_urdf(subject_asset(syn["protocol"]), dtype=torch.float64)
     space = shape_space(asset)
     out = {}
     for p, name in enumerate(asset.part_names):
@@ -56,13 +63,19 @@ def model_dimensions(urdf) -> dict[str, dict[str, float]]:
 
 
 def tip_errors(session_dir, results) -> str:
+    """Fingertips' mean / max errors; for a whole body also the joint centres' mean and max."""
     from torchtrack.evaluate import evaluate
 
     ev = evaluate(session_dir, results)
     info = json.loads((Path(results) / "run.json").read_text())
     lost = info["frame_counts"]["lost"]
     tips = [ev.link(n) for n in ("r_fingertip", "l_fingertip")]
-    return ", ".join(f"{t.link} {t.mean_mm:.2f}/{t.max_mm:.1f}" for t in tips) + f" mm (mean/max), {lost} lost"
+    text = ", ".join(f"{t.link} {t.mean_mm:.2f}/{t.max_mm:.1f}" for t in tips)
+    centres = [e for e in ev.links if e.link.endswith("_centre")]
+    if centres:
+        mean = float(np.mean([e.mean_mm for e in centres]))
+        text += f", joint centres {mean:.2f}/{max(e.max_mm for e in centres):.1f}"
+    return text + f" mm (mean/max), {lost} lost"
 
 
 def main() -> int:
@@ -76,21 +89,22 @@ def main() -> int:
     ap.add_argument("--shape-error", type=float, default=3.0, help="mm RMS of the rendered subject's shape error")
     ap.add_argument("--no-symmetric", action="store_true", help="left and right parts get their own lengths")
     ap.add_argument("--acquire-from", help="acquire from this protocol's session instead of the 'acquire' protocol")
+    ap.add_argument("--rig", default="orthogonal3", help="the sessions' rig")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
     from torchtrack.acquire import acquire
-    from torchtrack.assets import upper_body_urdf
     from torchtrack.config import TrackerConfig
     from torchtrack.io import open_session
     from torchtrack.pipeline import track_sessions
     from torchtrack.synth import synthesize
 
     def session(protocol, frames):
-        path = args.work / f"{protocol}-{frames}-te{args.template_error:g}-se{args.shape_error:g}-s{args.seed}"
+        path = args.work / (f"{protocol}-{frames}-te{args.template_error:g}-se{args.shape_error:g}-s{args.seed}"
+                            f"-{Path(args.rig).stem}")
         if not (path / "session.toml").is_file():
             synthesize(protocol, path, frames=frames, seed=args.seed, template_error=args.template_error,
-                       shape_error_mm=args.shape_error, progress=False)
+                       shape_error_mm=args.shape_error, rig=args.rig, progress=False)
         return path
 
     args.work.mkdir(parents=True, exist_ok=True)
@@ -123,7 +137,7 @@ def main() -> int:
     for protocol in args.track:
         s = session(protocol, args.track_frames)
         print(f"\n{s.name}:")
-        for label, tag, urdf in (("subject's own", "own", upper_body_urdf()),
+        for label, tag, urdf in (("subject's own", "own", subject_asset(protocol)),
                                  ("acquired", "acquired", model_dir / "subject.urdf"), ("template", "template", None)):
             out = args.work / f"track-{s.name}-{tag}-{model_dir.name}"
             track_sessions([s], [out], config, overwrite=True, model=urdf)

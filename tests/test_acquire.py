@@ -114,6 +114,16 @@ def test_shape_space_of_the_upper_body():
     assert len(set(shape_space(model, symmetric=False).length_group)) == len(space.part_names)
 
 
+def test_hidden_parts_are_carried_by_the_parts_below_them():
+    from torchtrack.assets import full_body_urdf
+
+    space = shape_space(BodyModel.from_urdf(full_body_urdf(), dtype=torch.float64))
+    names = space.part_names
+    below = {names[p]: {names[c] for c in cs} for p, cs in enumerate(space.carries)}
+    assert below["pelvis"] == {"torso", "r_thigh", "l_thigh"}  # through the hips' links without geometry
+    assert below["neck"] == {"head"} and below["r_shank"] == {"r_foot"} and below["head"] == set()
+
+
 def test_landmarks_and_joints_scale_with_their_segment():
     model = BodyModel.from_urdf(upper_body_urdf(), dtype=torch.float64)
     space = shape_space(model)
@@ -215,12 +225,14 @@ def test_signed_outline_distance_is_zero_half_way_between_pixels():
     assert v[3] < -4 and v[4] == pytest.approx(5.5)
 
 
-def test_fit_recovers_known_scales_of_a_rendered_chain(tmp_path):
+@pytest.mark.parametrize("silhouette_weight", [0.0, 0.5])
+def test_fit_recovers_known_scales_of_a_rendered_chain(tmp_path, silhouette_weight):
     offset = np.array([[math.log(1.1), math.log(0.9), math.log(1.1), math.log(0.92)],
                        [math.log(0.92), math.log(1.1), math.log(1.08), math.log(0.9)]])
     template, space, cams, q, sdt = _chain_case(tmp_path, offset)
     q0 = q + 0.03  # poses known only roughly
-    fit = fit_shape(template, space, cams, torch.eye(4, dtype=torch.float64), sdt, q0)
+    fit = fit_shape(template, space, cams, torch.eye(4, dtype=torch.float64), sdt, q0,
+                    settings=FitSettings(silhouette_weight=silhouette_weight))
     assert fit.estimated.all()
     err = (fit.theta.exp() - torch.as_tensor(offset).exp()).abs()
     assert err[:, 0].max() < 0.01  # segment lengths within 1 % (3 mm)
@@ -230,6 +242,28 @@ def test_fit_recovers_known_scales_of_a_rendered_chain(tmp_path):
     skipped = fit_shape(template, space, cams, torch.eye(4, dtype=torch.float64), sdt, q0,
                         settings=FitSettings(fit_shape=False))
     assert (skipped.theta.exp() - torch.as_tensor(offset).exp()).abs()[:, 0].max() > 0.05
+
+
+def test_silhouette_term_is_least_at_the_true_shape_with_the_gradient_of_finite_differences(tmp_path):
+    from torchtrack.acquire.fit import Kinematics, _SilhouetteTerm
+
+    offset = np.array([[math.log(1.1), math.log(0.9), math.log(1.1), math.log(0.92)],
+                       [math.log(0.92), math.log(1.1), math.log(1.08), math.log(0.9)]])
+    template, space, cams, q, sdt = _chain_case(tmp_path, offset)
+    root = torch.eye(4, dtype=torch.float64)
+    term = _SilhouetteTerm(template, space, cams, root, sdt, torch.arange(len(q)), FitSettings())
+    kin = Kinematics(template)
+    truth = torch.as_tensor(offset)
+    at_truth, at_template = float(term(kin, truth, q)), float(term(kin, torch.zeros_like(truth), q))
+    assert at_truth < 0.25 * at_template  # about (px off)^2, with a floor from the grid's blur at the truth
+    theta = (0.5 * truth).clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(term(kin, theta, q), theta)
+    h = 1e-6
+    for idx in [(0, 0), (0, 2), (1, 1), (1, 3)]:
+        e = torch.zeros_like(truth)
+        e[idx] = h
+        fd = (float(term(kin, theta.detach() + e, q)) - float(term(kin, theta.detach() - e, q))) / (2 * h)
+        assert fd == pytest.approx(float(grad[idx]), rel=1e-3, abs=1e-6), idx
 
 
 def test_an_exact_template_does_not_drift(tmp_path):

@@ -17,8 +17,18 @@ the current estimate, before each of a few rounds of :class:`torch.optim.LBFGS`;
 round the residuals are differentiable in the shape (through the part maps, the joint
 origins and the forward kinematics written here) and in the poses.
 
-The cost is ``mean huber(r) + prior``, the prior a weak pull of the shape towards the
-template, a steep penalty on scale factors beyond ``exp(+-0.4)`` and one outside the joint limits.
+In the last round a silhouette term joins the outlines (``silhouette_weight > 0``): the soft
+silhouette of the shaped model (:func:`torchtrack.raster.soft.soft_coverage`, the differentiable
+soft rasteriser) against the observed silhouettes, on a coarse grid and a few of the frames. The
+outline residuals pull only where a model outline point lies; the soft silhouette's gradient
+reaches every part whose projected area disagrees, a hidden neck or a limb seen end-on included.
+Its disagreement ``sum over cells (c - o)^2 * cell^3 / perimeter`` (cells of ``cell`` pixels,
+the observed outline's length in pixels) is about ``delta^2`` for an outline ``delta`` pixels
+off, so that half of it weighs like the outline's Huber loss below ``huber_px``.
+
+The cost is ``mean huber(r) + silhouette_weight * silhouette + prior``, the prior a weak pull of the
+shape towards the template, a steep penalty on scale factors beyond ``exp(+-0.4)`` and one outside the
+joint limits.
 """
 
 from __future__ import annotations
@@ -56,7 +66,11 @@ class FitSettings:
         contour_cos: nodes with ``|n . ray|`` below this are occluding-contour candidates.
         prior: weight of ``sum theta^2`` (pulls unobserved shape towards the template).
         min_points: a part needs this many outline points over all frames ...
-        min_cameras: ... seen in this many cameras, else its shape stays the template's.
+        min_cameras: ... seen in this many cameras, or a part below it that has them
+            (:attr:`~torchtrack.acquire.shape.ShapeSpace.carries`), else its shape stays the template's.
+        silhouette_weight: weight of the soft-silhouette term in the last round (0: outlines only).
+        silhouette_frames: how many of the frames (evenly spread) the silhouette term draws.
+        silhouette_cells: the silhouette grid's longer side, cells.
         fit_shape: estimate the shape (False: poses only; a reference for tests).
     """
 
@@ -69,6 +83,9 @@ class FitSettings:
     prior: float = 0.02
     min_points: int = 60
     min_cameras: int = 2
+    silhouette_weight: float = 0.0
+    silhouette_frames: int = 4
+    silhouette_cells: int = 160
     fit_shape: bool = True
 
 
@@ -276,6 +293,55 @@ class _ShapedModel:
         return x, n, x.new_zeros(*x.shape, 0)
 
 
+class _SilhouetteTerm:
+    """The soft silhouettes of the shaped model against the observed ones, on a few frames (module docstring).
+
+    Args:
+        model, space, cameras, root, sdt: as :func:`fit_shape` takes them.
+        frames: (F,) the frames drawn (indices into ``sdt``).
+        settings: the :class:`FitSettings`.
+    """
+
+    def __init__(self, model, space, cameras, root, sdt, frames, settings: FitSettings) -> None:
+        from torchtrack.raster.meshes import part_meshes_tensors
+        from torchtrack.search.refine import silhouette_targets
+
+        self.space, self.cameras, self.root, self.frames = space, cameras, root, frames
+        sizes = cameras.sizes
+        self.scale = min(1.0, float(settings.silhouette_cells) / float(sizes.max()))
+        targets, has, perimeter = [], [], []
+        for t in frames.tolist():
+            inside = [sdt[t, c, : int(h), : int(w)] < 0 for c, (w, h) in enumerate(sizes.tolist())]
+            tg, hv = silhouette_targets(inside, sizes, self.scale)
+            targets.append(tg)
+            has.append(hv)
+            # the observed outline's length: inside pixels next to an outside one (sdt -1/2)
+            perimeter.append(torch.stack([((m_sdt < 0) & (m_sdt > -1)).sum() for m_sdt in sdt[t]]).double())
+        self.target = torch.stack(targets).double()  # (F, C, Hs, Ws)
+        self.has = torch.stack(has)
+        self.perimeter = torch.stack(perimeter).clamp_min(1.0)
+        meshes = part_meshes_tensors(model, 600)
+        self.verts, self.vert_link = meshes.verts.double(), meshes.vert_link
+        self.vert_part = torch.as_tensor(space.link_part, dtype=torch.long)[meshes.vert_link]
+        self.faces, self.face_part, self.n_parts = meshes.faces, meshes.face_part, meshes.n_parts
+        self.sigma_px = 0.5 / self.scale  # half a cell: no aliasing, and narrow boxes
+
+    def __call__(self, kin, theta: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """The mean disagreement over the frames and the cameras that see a silhouette."""
+        from torchtrack.raster.soft import soft_coverage
+
+        if not bool(self.has.any()):
+            return theta.new_zeros(())
+        R, t = kin(q[self.frames], joint_origins(self.space, theta), self.root)
+        xl = deform_points(self.space, theta, self.vert_part, self.verts)
+        xw = (R[:, self.vert_link] @ xl[None, :, :, None])[..., 0] + t[:, self.vert_link]
+        cov = soft_coverage(self.cameras.world_to_camera(xw), self.faces, self.face_part, self.cameras,
+                            n_parts=self.n_parts, sigma_px=self.sigma_px, raster_scale=self.scale, cutoff=4.0)
+        cell = 1.0 / self.scale
+        d = ((cov - self.target) ** 2).flatten(2).sum(-1) * cell**3 / self.perimeter  # (F, C)
+        return (d * self.has).sum() / self.has.sum()
+
+
 def fit_shape(
     model,
     space: ShapeSpace,
@@ -382,6 +448,12 @@ def fit_shape(
             first += n
         return sample_map(maps, ti * C + ci, torch.cat(uv))
 
+    silhouette = None
+    if settings.silhouette_weight > 0 and settings.silhouette_frames > 0 and settings.fit_shape:
+        used = torch.nonzero(w_frame > 0).flatten()
+        pick = torch.linspace(0, len(used) - 1, min(settings.silhouette_frames, len(used))).round().long()
+        silhouette = _SilhouetteTerm(model, space, cameras, root, sdt, used[pick], settings) if len(used) else None
+
     cost = math.nan
     r_val = torch.zeros(0, dtype=dt)
     keep_idx = (torch.zeros(0, dtype=torch.long),) * 3 + (torch.zeros(0, 3, dtype=dt),)
@@ -401,7 +473,10 @@ def fit_shape(
             counts = torch.bincount(part, minlength=P)
             cams = torch.zeros(P, C, dtype=torch.bool)
             cams[part, ci] = True
-            estimated = (counts >= settings.min_points) & (cams.sum(1) >= settings.min_cameras)
+            seen = (counts >= settings.min_points) & (cams.sum(1) >= settings.min_cameras)
+            # a hidden part whose children are seen is observed through their joint origins
+            through = torch.tensor([bool(seen[list(c)].any()) if c else False for c in space.carries], dtype=torch.bool)
+            estimated = seen | through
         keep_idx = (ti, ci, ni, delta)
         lf, gf, qv = length_free.clone(), girth_free.clone(), q.clone()
         free = [x for x, on in ((lf, settings.fit_shape), (gf, settings.fit_shape), (qv, not hold_q)) if on]
@@ -410,12 +485,15 @@ def fit_shape(
         for x in free:
             x.requires_grad_(True)
         sel = (ti, ci, ni, delta, w_frame[ti], float(w_frame[ti].sum()) or 1.0)
+        soft = silhouette if rnd == max(1, settings.rounds) - 1 else None
 
-        def objective(*_, sel=sel, lf=lf, gf=gf, qv=qv):
+        def objective(*_, sel=sel, lf=lf, gf=gf, qv=qv, soft=soft):
             ti, ci, ni, delta, weight, wsum = sel
             th = assemble(lf, gf)
             r, ok = residuals(th, qv, ti, ci, ni, delta)
             loss = (weight * _huber(r, settings.huber_px) * ok.to(dt)).sum() / wsum
+            if soft is not None:
+                loss = loss + settings.silhouette_weight * soft(kin, th, qv)
             loss = loss + settings.prior * (th * th).sum() + 1e3 * (torch.relu(th.abs() - 0.4) ** 2).sum()
             return loss + 1e3 * (torch.relu(qv - hi) ** 2 + torch.relu(lo - qv) ** 2).sum()
 

@@ -352,6 +352,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--n-frames", type=int, default=DEFAULT_FRAMES, help=f"frames used (default {DEFAULT_FRAMES})")
     p.add_argument("--overwrite", action="store_true", help="replace a model folder written earlier")
+    p.add_argument("--silhouette-weight", type=float, default=FitSettings.silhouette_weight,
+                   help="weight of the soft-silhouette term in the fit's last round (default "
+                        f"{FitSettings.silhouette_weight:g}: outlines only)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
 
 
@@ -361,10 +364,13 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise TorchtrackError(None, f"--threads must be at least 1, got {args.threads}")
     if args.n_frames < 1:
         raise TorchtrackError(None, f"--n-frames must be at least 1, got {args.n_frames}")
+    if not (math.isfinite(args.silhouette_weight) and args.silhouette_weight >= 0):
+        raise TorchtrackError(None, f"--silhouette-weight must be >= 0, got {args.silhouette_weight}")
     torch.set_num_threads(args.threads)
     info = acquire(
         args.session, args.out, frames=None if args.frames is None else tuple(args.frames),
         template=args.template, symmetric=args.symmetric, overwrite=args.overwrite, n_frames=args.n_frames,
+        settings=FitSettings(silhouette_weight=args.silhouette_weight),
     )
     for name, p in info["parts"].items():
         flag = "" if p["estimated"] else "  (not estimated: template kept)"

@@ -72,6 +72,9 @@ class ShapeSpace:
         radius: (P, 3) template mean radius (metres) at the stations, from the part's mesh.
         bands: per part and station, ``(t, r)``: the normalised axial coordinates and radial distances of the
             mesh vertices within 0.04 of the station, over which a radius is averaged.
+        carries: per part, the parts that hang next below it (through links without geometry): its map
+            moves their joint origins, so their outlines observe its shape even where its own is hidden
+            (a pelvis between the thighs and the torso, a neck under the head).
     """
 
     part_names: tuple[str, ...]
@@ -84,6 +87,7 @@ class ShapeSpace:
     length_group: np.ndarray
     radius: np.ndarray
     bands: tuple = ()
+    carries: tuple = ()
 
     @property
     def n_parts(self) -> int:
@@ -174,6 +178,16 @@ def shape_space(model, *, symmetric: bool = True) -> ShapeSpace:
         radii.append([float(r.mean()) for _, r in bands[-1]])
     link_part = np.array([part_of.get(n, -1) for n in names])
     origin_part = np.array([link_part[parent[c]] if parent[c] >= 0 else -1 for c in range(L)])
+    carries = []
+    for name in parts:
+        below, stack = [], list(children.get(index[name], []))
+        while stack:
+            c = stack.pop()
+            if link_part[c] >= 0:
+                below.append(int(link_part[c]))
+            else:
+                stack.extend(children.get(c, []))
+        carries.append(tuple(sorted(below)))
     group = np.arange(len(parts))
     if symmetric:
         for p, name in enumerate(parts):
@@ -191,6 +205,7 @@ def shape_space(model, *, symmetric: bool = True) -> ShapeSpace:
         length_group=group,
         radius=np.array(radii).reshape(-1, len(STATIONS)),
         bands=tuple(bands),
+        carries=tuple(carries),
     )
 
 
