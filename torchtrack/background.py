@@ -53,10 +53,10 @@ def _stills_for(paths: list[str], cameras: tuple[str, ...]) -> dict[str, list[Pa
     return out
 
 
-def _read_still(path: Path, size: tuple[int, int]) -> np.ndarray:
+def _read_still(path: Path, size: tuple[int, int], colour: bool = False) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
-    from torchtrack.io.frames import to_luminance
+    from torchtrack.io.frames import to_float_image
 
     try:
         with Image.open(path) as im:
@@ -71,11 +71,16 @@ def _read_still(path: Path, size: tuple[int, int]) -> np.ndarray:
             raise TorchtrackError(path, f"the still is {w}x{h}, the camera's images {size[0]}x{size[1]}")
         # the width of the calibrated camera, of a video resampled horizontally (torchtrack import): resample
         a = np.asarray(Image.fromarray(a).resize((size[0], size[1]), Image.BILINEAR))
-    return to_luminance(a, max_value=255)
+    return to_float_image(a, max_value=255, colour=colour)
 
 
-def estimate_session_background(session_dir, stills: list[str] = (), samples: int = 60, overwrite: bool = False):
-    """Estimate and write every camera's plate of a session (see the module); returns the report dict."""
+def estimate_session_background(session_dir, stills: list[str] = (), samples: int = 60, overwrite: bool = False,
+                                colour: bool | None = None):
+    """Estimate and write every camera's plate of a session (see the module); returns the report dict.
+
+    ``colour``: write colour plates (RGB PNGs) where the frames are in colour; ``None`` (the default)
+    decides from the first camera's first frame. A colour plate serves ``[evidence] colour`` and is
+    read as its luminance otherwise."""
     from torchtrack._files import atomic_target
     from torchtrack.evidence.plate import estimate_plate
     from torchtrack.io import open_session
@@ -94,11 +99,13 @@ def estimate_session_background(session_dir, stills: list[str] = (), samples: in
     frames_used = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(samples, n))})
     if len(frames_used) < 3:
         raise TorchtrackError(session.root, f"{n} frames: at least 3 are needed to estimate a background")
-    results, report = {}, {"frames": frames_used, "cameras": {}}
+    if colour is None:
+        colour = session.frame(session.camera_names[0], 0, colour=True).ndim == 3
+    results, report = {}, {"frames": frames_used, "colour": bool(colour), "cameras": {}}
     for cam in session.camera_names:
         size = session.camera_size(cam)
-        frames = np.stack([session.frame(cam, k) for k in frames_used])
-        still_images = [_read_still(p, size) for p in by_camera[cam]]
+        frames = np.stack([session.frame(cam, k, colour=colour) for k in frames_used])
+        still_images = [_read_still(p, size, colour and frames.ndim == 4) for p in by_camera[cam]]
         est = estimate_plate(frames, still_images)
         results[cam] = est
         report["cameras"][cam] = {

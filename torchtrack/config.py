@@ -193,6 +193,19 @@ class EvidenceSettings:
             into the hole).
         workers: threads extracting the cameras' evidence in parallel (1: in the tracking thread).
             The results do not depend on it; match it to the free cores.
+        colour: subtract the background in colour where frames and plate have it (the largest
+            difference over R, G and B), so that a subject differing from the background in hue but
+            not in brightness is found; off, every image is taken as its luminance. Turn it on for
+            filmed colour footage; it costs about three times the subtraction's memory traffic.
+        shadow_suppression: with ``colour``, a pixel that is only darker (a shadow) or brighter (a
+            highlight) than the background, with the background's own chromaticity, is background
+            (Horprasert et al.'s brightness and chromaticity distortions,
+            :mod:`torchtrack.evidence.silhouette`). Turn it off for a subject of the background's colour.
+        shadow_min_brightness: the darkest shadow taken for background, as the fraction of the background's
+            brightness (0.5: half as bright). Lower it for deep shadows; raise it when dark clothing over a
+            light floor of the same hue is lost.
+        highlight_max_brightness: the brightest highlight taken for background, as a multiple of the
+            background's brightness.
     """
 
     k_sigma: float = field(default=4.0, metadata=_range(0.0, 100.0, lo_open=True))
@@ -220,6 +233,17 @@ class EvidenceSettings:
     min_contour_points: int = field(default=16, metadata=_range(0, 10**7))
     include_holes: bool = True
     workers: int = field(default=2, metadata=_range(1, 64))
+    colour: bool = False
+    shadow_suppression: bool = True
+    shadow_min_brightness: float = field(default=0.5, metadata=_range(0.0, 1.0, lo_open=True))
+    highlight_max_brightness: float = field(default=1.2, metadata=_range(1.0, 10.0))
+
+    @property
+    def shadow(self) -> tuple[float, float] | None:
+        """The brightness range of :class:`~torchtrack.evidence.BackgroundModel`'s shadow test, or None."""
+        if not (self.colour and self.shadow_suppression):
+            return None
+        return (self.shadow_min_brightness, self.highlight_max_brightness)
 
     def __post_init__(self) -> None:
         for f in fields(self):

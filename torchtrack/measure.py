@@ -285,6 +285,7 @@ def inner_contours(
     """
     from torchtrack.evidence.curve import contour_plane_normals
     from torchtrack.evidence.edges import search_along_normals
+    from torchtrack.evidence.silhouette import luminance
 
     m = setup.settings
     if not m.inner_contours or appearance.inner_contour is None:
@@ -305,7 +306,7 @@ def inner_contours(
             idx = torch.nonzero(wanted[b, c]).flatten()
             if isinstance(img, str) or idx.numel() == 0 or (b, c) not in evidence.silhouettes:
                 continue  # no frame, no rim to search, or no silhouette (none observed, or out of view)
-            img = torch.as_tensor(img, dtype=torch.float32)
+            img = luminance(torch.as_tensor(img, dtype=torch.float32))
             n2 = n_all[b, c, idx]
             n2 = n2 / (n2 * n2).sum(-1, keepdim=True).sqrt().clamp_min(1e-6)
             z, _, ok = search_along_normals(

@@ -76,9 +76,10 @@ def _check_compatible(sessions, same_model: bool = True) -> None:
             raise TorchtrackError(s.root, f"model root pose differs from {first.root}'s")
 
 
-def _frame_source(sessions, cameras):
+def _frame_source(sessions, cameras, colour: bool = False):
     """``source(k) -> images[s][c]`` (or a reason string), one row per session; frame k+1 is decoded in
-    the background while frame k is being tracked (decoding releases the GIL)."""
+    the background while frame k is being tracked (decoding releases the GIL). ``colour``: colour
+    frames as (3, H, W) RGB."""
     from concurrent.futures import ThreadPoolExecutor
 
     from torchtrack.io import FrameError
@@ -95,7 +96,7 @@ def _frame_source(sessions, cameras):
                     if s.has_masks:  # a precomputed silhouette replaces background subtraction
                         row.append(torch.from_numpy(s.mask(c, k).astype(np.float32)))
                     else:
-                        row.append(torch.from_numpy(s.frame(c, k)))
+                        row.append(torch.from_numpy(s.frame(c, k, colour=colour)))
                 except FrameError as exc:
                     row.append(f"unusable frame ({exc})")
             out.append(row)
@@ -289,8 +290,10 @@ def track_sessions(
             raise TorchtrackError(
                 s.root / "session.toml", f"[initial] names joint {unknown[0]!r}, which the model {model_path} lacks"
             )
+    colour = config.evidence.colour
     backgrounds = [
-        [None if s.has_masks else torch.from_numpy(s.background(c)) for c in cameras.names] for s in opened
+        [None if s.has_masks else torch.from_numpy(s.background(c, colour=colour)) for c in cameras.names]
+        for s in opened
     ]
     known = [[None if s.has_masks else s.background_known(c) for c in cameras.names] for s in opened]
     # K hypotheses of every session: K rows of the batch sharing its image source
@@ -302,7 +305,7 @@ def track_sessions(
         model, cameras, row_configs, first.fps, root, backgrounds, sources=row_sources,
         share_evidence=share_evidence, known=known,
     )
-    source = _frame_source(opened, cameras)
+    source = _frame_source(opened, cameras, colour)
     try:
         starts = start_poses(tracker, opened, tracker.search_settings, source, start, end)
     except BaseException:

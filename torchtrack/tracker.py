@@ -45,6 +45,7 @@ import torch
 
 from torchtrack.appearance import Appearance, OccluderPoints, synthesize_appearance
 from torchtrack.config import TrackerConfig, config_to_dict
+from torchtrack.evidence.silhouette import luminance
 from torchtrack.filter import EKFState, UpdateResult, discretize, ekf_predict, iterated_update
 from torchtrack.hypotheses import distinct_rows
 from torchtrack.matching import Matches
@@ -101,6 +102,11 @@ def shared_config(configs: Sequence[TrackerConfig]) -> TrackerConfig:
                         f"{value!r}), which cannot vary within a batch: track it in a separate run"
                     )
     return configs[0]
+
+
+def _channels(image: torch.Tensor, colour: bool) -> torch.Tensor:
+    """A background image as the evidence takes it: its luminance unless ``[evidence] colour``."""
+    return image if colour or image.dim() == 2 else luminance(image)
 
 
 def _pose_prior(model) -> tuple[torch.Tensor, torch.Tensor]:
@@ -358,7 +364,8 @@ class Tracker:
                 BackgroundModel(torch.zeros(1, sizes[c][1], sizes[c][0]), torch.tensor(0.0), margin=0.5)
                 if bg is None
                 else BackgroundModel.from_images(
-                    torch.as_tensor(bg, dtype=torch.float32), k_sigma=ev.k_sigma, margin=ev.margin,
+                    _channels(torch.as_tensor(bg, dtype=torch.float32), ev.colour), k_sigma=ev.k_sigma,
+                    margin=ev.margin, shadow=ev.shadow,
                     known=None if known is None or known[s][c] is None else torch.as_tensor(known[s][c]),
                 )
                 for c, bg in enumerate(row)

@@ -186,8 +186,10 @@ def extract_evidence(
     signed = x[:, y0:y1, x0:x1] - bg_crop
     edges = None
     if cfg.use_canny:
+        # in colour, the edges of the colour difference: a subject that differs from the background in hue
+        # only has no luminance edge, and the background's own edges cancel
         edges = canny_on_outline(
-            x,
+            diff if x.shape[0] == 3 else x,
             mask,
             region,
             low_threshold=cfg.canny_low,

@@ -22,6 +22,10 @@ returns a background image with a mask of the pixels it knows:
    the silhouettes. Where the subject passes so often that no value holds most frames, a still's
    value is taken when more frames show it than any other.
 
+Colour frames ``(N, 3, H, W)`` are decided on their luminance; the plate then takes each pixel's
+colour from where its luminance came: the per-channel median of the frames, or the still's colour
+under the same exposure match.
+
 Unknown pixels make no silhouette (:class:`~torchtrack.evidence.silhouette.BackgroundModel`'s
 ``known``), and no outline point is taken next to them.
 """
@@ -42,7 +46,7 @@ class PlateEstimate:
     """A background estimated from frames.
 
     Attributes:
-        background: (H, W) float32 in [0, 1].
+        background: (H, W) float32 in [0, 1] ((3, H, W) RGB from colour frames).
         known: (H, W) bool, the pixels whose background is known.
         agree: (H, W) float32, the fraction of the frames that agree with ``background``.
         ghost: (H, W) bool, the pixels filled from a still (the subject covered them in most frames).
@@ -84,9 +88,10 @@ def _convex_hull_mask(mask: np.ndarray) -> np.ndarray:
     return np.asarray(im, dtype=bool) | mask
 
 
-def _match_exposure(still: np.ndarray, median: np.ndarray) -> np.ndarray:
+def _match_exposure(still: np.ndarray, median: np.ndarray) -> tuple[np.ndarray, float, float]:
     """The still with the gain and offset that best match it to the median where the two agree (the
-    half of the pixels that differ least, twice): a still taken at another time, under other light."""
+    half of the pixels that differ least, twice): a still taken at another time, under other light.
+    Returns the matched still, the gain and the offset."""
     a, b = 1.0, 0.0
     for _ in range(2):
         r = np.abs(a * still + b - median)
@@ -97,7 +102,20 @@ def _match_exposure(still: np.ndarray, median: np.ndarray) -> np.ndarray:
             break
         a = float(((x - x.mean()) * (y - y.mean())).mean() / var)
         b = float(y.mean() - a * x.mean())
-    return np.clip(a * still + b, 0.0, 1.0).astype(np.float32)
+    return np.clip(a * still + b, 0.0, 1.0).astype(np.float32), a, b
+
+
+def _luminance(img: np.ndarray) -> np.ndarray:
+    """(..., H, W) luminance of (..., 3, H, W) RGB."""
+    return (0.299 * img[..., 0, :, :] + 0.587 * img[..., 1, :, :] + 0.114 * img[..., 2, :, :]).astype(np.float32)
+
+
+def _median_over_frames(frames: np.ndarray, rows: int = 64) -> np.ndarray:
+    """The per-pixel median over axis 0 of (N, ..., H, W), a band of rows at a time (bounded temporaries)."""
+    out = np.empty(frames.shape[1:], dtype=np.float32)
+    for y in range(0, frames.shape[-2], rows):
+        out[..., y : y + rows, :] = np.median(frames[..., y : y + rows, :], axis=0)
+    return out
 
 
 def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_sigma: float = 4.0,
@@ -108,8 +126,9 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
 
     Args:
         frames: (N, H, W) frames in [0, 1], sampled over the session (N >= 3; the more the subject
-            moves between them, the better).
-        stills: (H, W) images of the same view with the subject elsewhere or absent.
+            moves between them, the better), or (N, 3, H, W) colour frames.
+        stills: (H, W) images of the same view with the subject elsewhere or absent ((3, H, W) with
+            colour frames).
         k_sigma, margin: the foreground threshold, as :class:`~torchtrack.evidence.silhouette.BackgroundModel`'s.
         min_agree: the fraction of frames that must agree with a pixel's median for it to be known.
         motion_reach_px: a still's disagreement within this many pixels of the frames' motion is a ghost.
@@ -125,9 +144,15 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
     from scipy import ndimage
 
     f = np.asarray(frames, dtype=np.float32)
+    colour = f.ndim == 4 and f.shape[1] == 3
+    if colour:
+        rgb, f = f, _luminance(f)
     if f.ndim != 3 or f.shape[0] < 3:
-        raise ValueError(f"frames must be (N >= 3, H, W), got shape {f.shape}")
-    median = np.median(f, axis=0).astype(np.float32)
+        raise ValueError(f"frames must be (N >= 3, H, W) or (N >= 3, 3, H, W), got shape {np.shape(frames)}")
+    median = _median_over_frames(f)
+    # where each pixel's value comes from: -1 the frames' median, i the i-th still
+    source = np.full(median.shape, -1, dtype=np.int64)
+    gains = []
     sigma = _noise_sigma(f, median)
     tol = k_sigma * math.sqrt(2.0) * sigma + margin
     agree_each = np.abs(f - median[None]) <= tol
@@ -142,11 +167,16 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
     # the subject's workspace, the convex hull of its motion: a ghost (the body inside its moving limbs)
     # lies in it, a still's own subject standing elsewhere does not
     workspace = _convex_hull_mask(near_motion)
-    for still in stills:
+    for i, still in enumerate(stills):
         s = np.asarray(still, dtype=np.float32)
+        if colour:
+            if s.shape != rgb.shape[1:]:
+                raise ValueError(f"a still of shape {s.shape} does not match the frames' {rgb.shape[1:]}")
+            s = _luminance(s)
         if s.shape != median.shape:
             raise ValueError(f"a still of shape {s.shape} does not match the frames' {median.shape}")
-        s = _match_exposure(s, median)
+        s, gain, offset = _match_exposure(s, median)
+        gains.append((gain, offset))
         differs = ndimage.binary_opening(np.abs(s - median) > tol, structure=np.ones((3, 3), bool))
         labels, n = ndimage.label(differs)
         if n == 0:
@@ -158,11 +188,20 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
         take[0] = False
         fill = take[labels] & ~ghost
         background[fill] = s[fill]
+        source[fill] = i
         ghost |= fill
         # where the subject passes often, no value holds most frames; the still's holds those it is absent from
         agree_s = (np.abs(f - s[None]) <= tol).mean(0).astype(np.float32)
         better = ~ghost & (agree_s > agree) & (agree_s >= min_still_agree)
         background[better], agree[better] = s[better], agree_s[better]
+        source[better] = i
         seen |= better
     known = (agree >= min_agree) | ghost | seen
+    if colour:
+        background = _median_over_frames(rgb)
+        for i, (gain, offset) in enumerate(gains):
+            at = source == i
+            if at.any():
+                still = np.asarray(stills[i], dtype=np.float32)
+                background[:, at] = np.clip(gain * still[:, at] + offset, 0.0, 1.0)
     return PlateEstimate(background, known, agree, ghost, sigma)

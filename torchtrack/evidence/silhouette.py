@@ -5,6 +5,17 @@ background". This module estimates the camera noise from the background itself, 
 the background difference at a multiple of that noise, cleans the binary mask with a 3x3
 opening and closing, and drops small connected components.
 
+On colour images the difference is the largest over the channels, and shadows and highlights
+can be told from the subject by the brightness and chromaticity distortions of Horprasert,
+Harwood & Davis ("A statistical approach for real-time robust background subtraction and shadow
+detection", ICCV Frame-Rate Workshop 1999): with the brightness distortion ``a = (I . B) / (B . B)``,
+the brightness scale that brings the background colour ``B`` closest to the pixel's ``I``, a pixel
+whose ``a`` lies in the model's ``shadow`` range is compared with ``a B`` instead of ``B``. A shadow
+(the same colour, darker) or a highlight then differs by its chromaticity distortion
+``I - a B``, about the noise, and is background; the subject, of another colour, keeps its
+difference. A subject of the background's very colour, only darker or brighter within the range,
+is taken for a shadow: the range trades the two.
+
 All work happens inside a region of interest (ROI) around the predicted silhouette, so a
 640x480 frame is never processed in full once tracking runs. Regions are integer pixel
 bounds ``(x0, y0, x1, y1)`` with ``x1``/``y1`` exclusive (pixel ``(0, 0)`` is the *centre*
@@ -42,6 +53,7 @@ __all__ = [
     "erode3",
     "open_close3",
     "remove_small_components",
+    "luminance",
 ]
 
 Roi = tuple[int, int, int, int]
@@ -58,6 +70,13 @@ def _as_chw(img: torch.Tensor, name: str = "image") -> torch.Tensor:
     if not img.is_floating_point():
         raise ConfigError(None, f"{name} must be a floating tensor in [0, 1], got {img.dtype}")
     return img.unsqueeze(0) if img.dim() == 2 else img
+
+
+def luminance(img: torch.Tensor) -> torch.Tensor:
+    """``(H, W)`` BT.601 luminance of a ``(3, H, W)`` RGB image; a ``(H, W)`` or ``(1, H, W)`` one as it is."""
+    if img.dim() == 3 and img.shape[0] == 3:
+        return 0.299 * img[0] + 0.587 * img[1] + 0.114 * img[2]
+    return img[0] if img.dim() == 3 else img
 
 
 def estimate_noise_sigma(img: torch.Tensor, method: str = "mad") -> torch.Tensor:
@@ -120,6 +139,8 @@ class BackgroundModel:
         known: ``(H, W)`` bool, the pixels whose background is known (None: all). An unknown pixel
             (where a plate estimated from the frames, :mod:`torchtrack.evidence.plate`, has no
             value) is never foreground.
+        shadow: ``(low, high)`` range of the brightness distortion taken for a shadow (below 1) or a
+            highlight (above 1) on a colour background (module docstring); None: no suppression.
     """
 
     background: torch.Tensor
@@ -127,6 +148,7 @@ class BackgroundModel:
     k_sigma: float = 4.0
     margin: float = 0.02
     known: torch.Tensor | None = None
+    shadow: tuple[float, float] | None = None
 
     @property
     def threshold(self) -> float:
@@ -141,7 +163,7 @@ class BackgroundModel:
     @classmethod
     def from_images(
         cls, backgrounds: torch.Tensor, k_sigma: float = 4.0, margin: float = 0.02, sigma: float | None = None,
-        known: torch.Tensor | None = None,
+        known: torch.Tensor | None = None, shadow: tuple[float, float] | None = None,
     ) -> BackgroundModel:
         """Build the model from one or several background images of the empty scene.
 
@@ -154,6 +176,7 @@ class BackgroundModel:
             margin: see the class docstring.
             sigma: force the noise level instead of estimating it.
             known: ``(H, W)`` bool, the pixels whose background is known (default: all).
+            shadow: the brightness range of shadows and highlights (see the class docstring).
 
         Returns:
             the background model.
@@ -162,6 +185,8 @@ class BackgroundModel:
             raise ConfigError(None, "background must be a floating tensor in [0, 1]")
         if k_sigma <= 0 or margin < 0:
             raise ConfigError(None, f"need k_sigma > 0 and margin >= 0, got {k_sigma}, {margin}")
+        if shadow is not None and not (0 < float(shadow[0]) <= 1 <= float(shadow[1])):
+            raise ConfigError(None, f"the shadow range needs 0 < low <= 1 <= high, got {tuple(shadow)}")
         if backgrounds.dim() == 4:
             bg = backgrounds.mean(0)
             if sigma is None and backgrounds.shape[0] >= 2:
@@ -184,7 +209,9 @@ class BackgroundModel:
                 raise ConfigError(None, f"known mask {tuple(known.shape)} does not match the background "
                                         f"{tuple(bg.shape)}")
             known = None if bool(known.all()) else known
-        return cls(background=bg, sigma=s.detach(), k_sigma=float(k_sigma), margin=float(margin), known=known)
+        shadow = None if shadow is None else (float(shadow[0]), float(shadow[1]))
+        return cls(background=bg, sigma=s.detach(), k_sigma=float(k_sigma), margin=float(margin), known=known,
+                   shadow=shadow)
 
 
 def clip_roi(roi: Roi | None, width: int, height: int) -> Roi:
@@ -352,7 +379,7 @@ def subtract_background(
     x = _as_chw(frame, "frame")
     bg = model.background
     if x.shape[0] != bg.shape[0] and x.shape[0] == 3 and bg.shape[0] == 1:
-        x = (0.299 * x[0] + 0.587 * x[1] + 0.114 * x[2]).unsqueeze(0)
+        x = luminance(x).unsqueeze(0)
     if x.shape != bg.shape:
         raise ConfigError(None, f"frame {tuple(x.shape)} does not match the background {tuple(bg.shape)}")
     h, w = x.shape[-2:]
@@ -362,11 +389,14 @@ def subtract_background(
     if x1 <= x0 or y1 <= y0:
         return diff, mask
     d = diff[y0:y1, x0:x1]
-    ad = (x[:, y0:y1, x0:x1] - bg[:, y0:y1, x0:x1].to(x)).abs()
+    xb, bb = x[:, y0:y1, x0:x1], bg[:, y0:y1, x0:x1].to(x)
+    ad = (xb - bb).abs()
     if ad.shape[0] > 1:
         torch.amax(ad, dim=0, out=d)
     else:
         d.copy_(ad[0])
+    if model.shadow is not None and x.shape[0] == 3:
+        d.copy_(_shadow_suppressed(xb, bb, d, model.shadow, model.threshold))
     if model.known is not None:  # no silhouette where the background is unknown
         d.masked_fill_(~model.known[y0:y1, x0:x1].to(d.device), 0.0)
     m = torch.from_numpy(d.detach().cpu().numpy() > model.threshold).to(x.device)  # faster than torch on the CPU
@@ -385,6 +415,18 @@ def subtract_background(
             cols = torch.from_numpy(c + x0).to(x.device)[drop]
             mask[rows, cols] = False
     return diff, mask
+
+
+def _shadow_suppressed(x: torch.Tensor, b: torch.Tensor, d: torch.Tensor, shadow: tuple[float, float],
+                       threshold: float) -> torch.Tensor:
+    """The difference ``d`` (H, W) with the pixels whose brightness distortion lies in ``shadow`` compared with
+    the scaled background ``a B`` (module docstring). Too dark a background (``|B|`` under three thresholds)
+    has no reliable chromaticity and keeps its difference."""
+    bb = (b * b).sum(0)
+    a = (x * b).sum(0) / bb.clamp_min(1e-12)
+    scaled = (x - a * b).abs().amax(0)
+    lit = (a >= shadow[0]) & (a <= shadow[1]) & (bb > (3.0 * threshold) ** 2)
+    return torch.where(lit, torch.minimum(scaled, d), d)
 
 
 def _below_half_local_max(d: torch.Tensor, r: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 Frames are returned as ``float32`` arrays ``(H, W)`` in ``[0, 1]``: 8-bit images are
 divided by 255, 16-bit ones by 65535, colour is converted to luminance with the
-ITU-R BT.601 weights (``Y = 0.299 R + 0.587 G + 0.114 B``). Every failure to read a
+ITU-R BT.601 weights (``Y = 0.299 R + 0.587 G + 0.114 B``). With ``colour=True`` a colour
+image or video comes as ``(3, H, W)`` RGB instead (a grey one stays ``(H, W)``). Every failure to read a
 frame (missing file, truncated or corrupt data, wrong size) raises :class:`FrameError`
 naming the file, so the tracker can treat that frame as missing and carry on.
 
@@ -35,6 +36,7 @@ __all__ = [
     "write_video",
     "VideoReader",
     "to_luminance",
+    "to_float_image",
 ]
 
 #: Largest image (in pixels) torchtrack decodes: 8192 x 8192. Larger files are refused
@@ -81,6 +83,18 @@ def to_luminance(img: np.ndarray, *, max_value: float) -> np.ndarray:
         return _LUT8[a]
     out = a.astype(np.float64) / float(max_value)
     return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+def to_float_image(img: np.ndarray, *, max_value: float, colour: bool) -> np.ndarray:
+    """An integer image as float32 in ``[0, 1]``: luminance ``(H, W)``, or with ``colour`` an RGB
+    image as ``(3, H, W)`` (alpha ignored; a grey image stays ``(H, W)``)."""
+    a = np.asarray(img)
+    if not colour or a.ndim != 3 or a.shape[2] not in (3, 4):
+        return to_luminance(a, max_value=max_value)
+    rgb = np.ascontiguousarray(np.moveaxis(a[..., :3], -1, 0))
+    if rgb.dtype == np.uint8 and max_value == 255:
+        return _LUT8[rgb]
+    return np.clip(rgb.astype(np.float64) / float(max_value), 0.0, 1.0).astype(np.float32)
 
 
 def _open_png(path: Path) -> Image.Image:
@@ -145,21 +159,22 @@ def _decode(path: Path, size: tuple[int, int] | None) -> tuple[np.ndarray, float
         im.close()
 
 
-def read_png(path: str | os.PathLike, *, size: tuple[int, int] | None = None) -> np.ndarray:
+def read_png(path: str | os.PathLike, *, size: tuple[int, int] | None = None, colour: bool = False) -> np.ndarray:
     """Read an 8- or 16-bit PNG as float32 luminance in ``[0, 1]``.
 
     Args:
         path: the PNG file.
         size: expected ``(width, height)``; a different size is an error.
+        colour: return a colour PNG as ``(3, H, W)`` RGB.
 
     Returns:
-        ``(H, W)`` float32 in ``[0, 1]``.
+        ``(H, W)`` float32 in ``[0, 1]`` (``(3, H, W)`` for a colour PNG with ``colour``).
 
     Raises:
         FrameError: missing, unreadable, corrupt, too large or wrong-size image.
     """
     a, white = _decode(Path(path), size)
-    return to_luminance(a, max_value=white)
+    return to_float_image(a, max_value=white, colour=colour)
 
 
 def read_mask_png(path: str | os.PathLike, *, size: tuple[int, int] | None = None) -> np.ndarray:
@@ -175,12 +190,17 @@ def write_png(path: str | os.PathLike, img: np.ndarray) -> None:
 
     Args:
         path: destination ``.png``.
-        img: ``(H, W)`` ``uint8`` (8-bit PNG), ``uint16`` (16-bit PNG) or ``bool`` (0 / 255).
+        img: ``(H, W)`` ``uint8`` (8-bit PNG), ``uint16`` (16-bit PNG) or ``bool`` (0 / 255), or an
+            8-bit colour image ``(3, H, W)`` (RGB PNG).
     """
     path = Path(path)
     a = np.asarray(img)
+    if a.ndim == 3 and a.shape[0] == 3 and a.dtype == np.uint8:
+        with atomic_target(path) as tmp:
+            Image.fromarray(np.ascontiguousarray(np.moveaxis(a, 0, -1)), mode="RGB").save(tmp, format="PNG")
+        return
     if a.ndim != 2:
-        raise ValueError(f"write_png expects an (H, W) grey image, got shape {a.shape}")
+        raise ValueError(f"write_png expects an (H, W) grey or (3, H, W) uint8 colour image, got shape {a.shape}")
     if a.dtype == np.bool_:
         a = a.astype(np.uint8) * 255
     if a.dtype == np.uint8:
@@ -345,8 +365,12 @@ class VideoReader:
             container.close()
 
     # -- decoding --------------------------------------------------------------------
-    def _to_float(self, frame) -> np.ndarray:
+    def _to_float(self, frame, colour: bool = False) -> np.ndarray:
         bits = max((c.bits for c in frame.format.components), default=8)
+        if colour and len(frame.format.components) >= 3:
+            if bits > 8:
+                return to_float_image(frame.to_ndarray(format="rgb48le"), max_value=65535.0, colour=True)
+            return to_float_image(frame.to_ndarray(format="rgb24"), max_value=255.0, colour=True)
         if bits > 8:
             a = frame.to_ndarray(format="gray16le")
             return to_luminance(a, max_value=65535.0)
@@ -396,8 +420,8 @@ class VideoReader:
         frame, self._pending = self._pending, None
         return frame if frame is not None else next(self._iter)
 
-    def read(self, k: int) -> np.ndarray:
-        """Frame ``k`` as float32 ``(H, W)`` in ``[0, 1]``.
+    def read(self, k: int, colour: bool = False) -> np.ndarray:
+        """Frame ``k`` as float32 ``(H, W)`` in ``[0, 1]`` (``(3, H, W)`` RGB with ``colour`` for a colour video).
 
         Raises:
             IndexError: ``k`` outside ``[0, n_frames)``.
@@ -424,14 +448,14 @@ class VideoReader:
                     self._regular = False  # irregular time stamps: count frames, never seek
                 self._next = idx + 1
                 if idx == k:
-                    img = self._to_float(frame)
+                    img = self._to_float(frame, colour)
                     break
         except (FrameError, IndexError, MemoryError):
             raise
         except Exception as exc:
             self.close()
             raise self._fail(f"frame {k} cannot be decoded", exc) from None
-        if img.shape != (self.size[1], self.size[0]):
+        if img.shape[-2:] != (self.size[1], self.size[0]):
             raise self._fail(
                 f"frame {k} is {img.shape[1]}x{img.shape[0]}, expected {self.size[0]}x{self.size[1]}"
             )

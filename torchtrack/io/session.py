@@ -82,8 +82,8 @@ class _FolderFrames:
     def file(self, k: int) -> Path:
         return self.path / frame_name(k)
 
-    def read(self, k: int) -> np.ndarray:
-        return read_png(self.file(k), size=self.size)
+    def read(self, k: int, colour: bool = False) -> np.ndarray:
+        return read_png(self.file(k), size=self.size, colour=colour)
 
     def read_mask(self, k: int) -> np.ndarray:
         return read_mask_png(self.file(k), size=self.size)
@@ -104,8 +104,8 @@ class _VideoFrames:
         self.n_frames = reader.n_frames
         self.size = reader.size
 
-    def read(self, k: int) -> np.ndarray:
-        return self.reader.read(k)
+    def read(self, k: int, colour: bool = False) -> np.ndarray:
+        return self.reader.read(k, colour)
 
     missing: tuple[int, ...] = ()
 
@@ -255,33 +255,35 @@ class Session:
         return int(k)
 
     # -- images --------------------------------------------------------------------------
-    def frame(self, cam: int | str, k: int) -> np.ndarray:
-        """Frame ``k`` of camera ``cam``: float32 ``(H, W)`` luminance in ``[0, 1]``.
+    def frame(self, cam: int | str, k: int, *, colour: bool = False) -> np.ndarray:
+        """Frame ``k`` of camera ``cam``: float32 ``(H, W)`` luminance in ``[0, 1]``, or with ``colour``
+        a colour frame as ``(3, H, W)`` RGB.
 
         Raises:
             FrameError: the frame is missing, unreadable, corrupt or of the wrong size.
             IndexError: ``k`` outside ``[0, n_frames)``.
         """
-        return self._sources[self.camera_index(cam)].read(self._k(k))
+        return self._sources[self.camera_index(cam)].read(self._k(k), colour)
 
-    def frames(self, k: int) -> list[np.ndarray]:
-        """Frame ``k`` of every camera, calibration order: C arrays ``(H_c, W_c)``."""
+    def frames(self, k: int, *, colour: bool = False) -> list[np.ndarray]:
+        """Frame ``k`` of every camera, calibration order: C arrays ``(H_c, W_c)`` (or ``(3, H_c, W_c)``)."""
         k = self._k(k)
-        return [src.read(k) for src in self._sources]
+        return [src.read(k, colour) for src in self._sources]
 
     def missing_frames(self, cam: int | str) -> tuple[int, ...]:
         """Frame numbers absent from a camera's frame folder (always empty for a video)."""
         return self._sources[self.camera_index(cam)].missing
 
-    def background(self, cam: int | str) -> np.ndarray | None:
-        """The camera's background image, float32 ``(H, W)`` in ``[0, 1]``, or ``None`` if absent.
+    def background(self, cam: int | str, *, colour: bool = False) -> np.ndarray | None:
+        """The camera's background image, float32 ``(H, W)`` in ``[0, 1]`` (``(3, H, W)`` for a colour
+        plate with ``colour``), or ``None`` if absent.
 
         Raises:
             FrameError: the file is unreadable or of the wrong size.
         """
         i = self.camera_index(cam)
         path = self._backgrounds[i]
-        return None if path is None else read_png(path, size=self._sources[i].size)
+        return None if path is None else read_png(path, size=self._sources[i].size, colour=colour)
 
     def background_known(self, cam: int | str) -> np.ndarray | None:
         """The pixels of the camera's background that are known, bool ``(H, W)``, or ``None`` when all
