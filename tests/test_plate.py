@@ -132,3 +132,25 @@ def test_bad_stills_are_refused_before_anything_is_written(twoarm, tmp_path, cap
     write_png(small, np.zeros((10, 10), np.uint8))
     assert main(["background", str(session), "--stills", str(small)]) == 2
     assert "10x10" in capsys.readouterr().err and not (session / "background").exists()
+
+
+def test_a_bystander_where_the_still_shows_someone_else_keeps_the_median():
+    """The subject sways on its spot (its ghost varies over most of its region); right behind it a
+    bystander stands still in every frame where the still shows another person (the two regions where the
+    still differs merge): the ghost is filled from the still, the bystander stays in the plate, as the
+    frames show it. (A bystander apart from the subject, a region of its own that never varies, cannot be
+    told from a subject that never moved, and is taken from the still.)"""
+    g = np.random.default_rng(3)
+    H, W, N = 64, 64, 30
+    bg = (0.3 + 0.4 * g.random((H, W))).astype(np.float32)
+    frames = np.repeat(bg[None], N, 0) + g.normal(0, 0.004, (N, H, W)).astype(np.float32)
+    for k in range(N):
+        dy, dx = g.integers(-6, 7, 2)
+        frames[k, 18 + dy : 42 + dy, 16 + dx : 30 + dx] = 0.9  # the subject, swaying
+    frames[:, 14:46, 36:42] = 0.15  # the bystander, still
+    still = bg + g.normal(0, 0.004, (H, W)).astype(np.float32)
+    still[14:46, 26:43] = 0.95  # someone else, standing there (partly behind the subject) in the still
+    est = estimate_plate(np.clip(frames, 0, 1), [np.clip(still, 0, 1)])
+    assert np.abs(est.background - bg)[22:38, 20:26].max() < 0.03  # the ghost's core, filled
+    assert np.abs(est.background - 0.15)[16:44, 37:41].max() < 0.02  # the bystander kept
+    assert not est.ghost[16:44, 37:41].any()

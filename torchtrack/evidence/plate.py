@@ -15,7 +15,10 @@ returns a background image with a mask of the pixels it knows:
    it from a background. A still shows that place empty. A region where a still (its exposure
    matched to the frames) disagrees with the median and which touches the pixels where the frames
    moved (the subject's moving limbs join its body), with a fifth of it at least in the subject's
-   workspace (the convex hull of its motion), is a ghost, filled from the still. A region where a still disagrees
+   workspace (the convex hull of its motion), is a ghost, filled from the still. Where the subject
+   moved over most of such a region, its pixels where the frames hold the median steadily and never
+   show the still's value belong to the scene (a bystander who stands in the frames where the still
+   shows someone else) and keep the median. A region where a still disagrees
    away from all motion is the still's own content (the subject standing
    elsewhere in it, drawings on it), and the median stays. Without a still a ghost cannot be found:
    its pixels stay in the background, and the part of the subject standing there is invisible to
@@ -121,7 +124,8 @@ def _median_over_frames(frames: np.ndarray, rows: int = 64) -> np.ndarray:
 def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_sigma: float = 4.0,
                    margin: float = 0.02, min_agree: float = 0.5, motion_reach_px: int = 6,
                    min_region_px: int = 50, max_ghost_fraction: float = 0.25,
-                   min_still_agree: float = 0.1, min_motion: float = 0.1) -> PlateEstimate:
+                   min_still_agree: float = 0.1, min_motion: float = 0.1, steady: float = 0.9,
+                   min_still_seen: float = 0.02, moving_region: float = 0.5) -> PlateEstimate:
     """Estimate one camera's background from its frames (and stills), with the pixels it knows.
 
     Args:
@@ -137,6 +141,10 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
         max_ghost_fraction: larger ones are a change of the scene, not a subject, and left too.
         min_still_agree: a still's value replaces a pixel's when more frames agree with it than with
             the current value, and at least this fraction (the subject covers it in most frames).
+        steady: a pixel whose frames agree with its median at least this often holds steady ...
+        min_still_seen: ... unless this fraction of the frames shows the still's value there.
+        moving_region: in a ghost region whose pixels are at least this fraction unsteady (a subject that
+            moved), its steady pixels are the scene, not the ghost (module docstring).
 
     Returns:
         The :class:`PlateEstimate`.
@@ -186,12 +194,21 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
         inside = np.bincount(labels[workspace].ravel(), minlength=n + 1) / np.maximum(sizes, 1)  # share in it
         take = (sizes >= min_region_px) & touches & (inside >= 0.2) & (sizes <= max_ghost_fraction * median.size)
         take[0] = False
-        fill = take[labels] & ~ghost
+        agree_s = (np.abs(f - s[None]) <= tol).mean(0).astype(np.float32)
+        # in a region that varies over most of it (a subject that moved), the pixels where the frames vary, or
+        # show the still's value now and then, are the subject's ghost; where they hold the median steadily
+        # and never show the still's value, the median is the scene and the still holds something else
+        # (someone standing where a bystander stands in the frames). A region that is mostly steady is taken
+        # whole: a subject that hardly moved
+        varies = (agree < steady) | (agree_s >= min_still_seen)
+        moving = np.bincount(labels[varies].ravel(), minlength=n + 1) >= moving_region * sizes
+        region = take[labels]
+        fill = region & (varies | ~moving[labels])
+        fill = ndimage.binary_fill_holes(fill) & region & ~ghost  # the ghost's steady core, enclosed
         background[fill] = s[fill]
         source[fill] = i
         ghost |= fill
         # where the subject passes often, no value holds most frames; the still's holds those it is absent from
-        agree_s = (np.abs(f - s[None]) <= tol).mean(0).astype(np.float32)
         better = ~ghost & (agree_s > agree) & (agree_s >= min_still_agree)
         background[better], agree[better] = s[better], agree_s[better]
         source[better] = i
