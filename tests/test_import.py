@@ -82,3 +82,30 @@ def test_videos_pair_by_number_and_a_resampled_width_is_stated(filmed, tmp_path,
     assert main(["import", str(renamed), "--calibration", str(tmp_path / "calibration.toml"), "--model", str(urdf),
                  "--out", str(tmp_path / "u")]) == 2
     assert "calibrated at 320x180" in capsys.readouterr().err and not (tmp_path / "u").exists()
+
+
+def test_scaled_import_keeps_the_projections(filmed, tmp_path, capsys):
+    """--scale 0.5: videos at half size, and the scaled intrinsics project every point where the full-size
+    ones do, scaled (pixel centres at integers: c' = (c + 1/2) s - 1/2)."""
+    import torch
+    from PIL import Image
+
+    from torchtrack.io import open_session
+
+    src, videos, session = filmed
+    out = tmp_path / "half"
+    urdf = next((src / "model").glob("*.urdf"))
+    assert main(["import", str(videos), "--calibration", str(src / "calibration.toml"), "--model", str(urdf),
+                 "--out", str(out), "--scale", "0.5"]) == 0
+    assert "re-encoded at 0.5" in capsys.readouterr().out
+    half = open_session(out, require_background=False)
+    assert half.n_frames == 6 and half.camera_size("front") == (120, 90)
+    X = torch.tensor([[0.1, -0.2, 1.2], [0.3, 0.25, 1.0], [-0.2, 0.1, 1.4]], dtype=torch.float64)
+    full_uv = session.cameras.to(dtype=torch.float64).project(X)
+    half_uv = half.cameras.to(dtype=torch.float64).project(X)
+    torch.testing.assert_close(half_uv, (full_uv + 0.5) * 0.5 - 0.5, atol=1e-9, rtol=0)
+    small = np.asarray(Image.fromarray(session.frame("front", 3)).resize((120, 90), Image.BOX))
+    assert np.abs(half.frame("front", 3) - small).mean() < 0.02  # the same frame, area-resampled
+    assert main(["import", str(videos), "--calibration", str(src / "calibration.toml"), "--model", str(urdf),
+                 "--out", str(tmp_path / "bad"), "--scale", "1.5"]) == 2
+    assert "--scale" in capsys.readouterr().err and not (tmp_path / "bad").exists()

@@ -376,17 +376,22 @@ def test_a_free_root_is_searched_over_the_visual_hull():
     model = BodyModel.from_urdf(full_body_urdf(), node_budget=400, dtype=torch.float64)
     cams = make_rig("ring4", (320, 240), target=(1.0, -0.5, 0.95), extent=2.6, distance=3.0)
     sils = []
-    for c in range(len(cams)):  # a box-shaped subject 1 m off the floor origin, seen by every camera
-        X = torch.tensor([[x, y, z] for x in (0.8, 1.2) for y in (-0.7, -0.3) for z in (0.0, 1.8)], dtype=torch.float64)
-        uv = cams.subset([c]).project(X)[0]
-        lo, hi = uv.min(0).values.floor().long(), uv.max(0).values.ceil().long()
+    for c in range(len(cams)):  # a box-shaped subject 1 m off the floor origin, seen by every camera ...
         s = torch.zeros(240, 320, dtype=torch.bool)
-        s[lo[1]:hi[1], lo[0]:hi[0]] = True
+        # ... and a smaller one, a bystander, 1.5 m away
+        for xs, ys, zs in (((0.8, 1.2), (-0.7, -0.3), (0.0, 1.8)), ((-0.6, -0.4), (0.4, 0.6), (0.0, 1.0))):
+            X = torch.tensor([[x, y, z] for x in xs for y in ys for z in zs], dtype=torch.float64)
+            uv = cams.subset([c]).project(X)[0]
+            lo, hi = uv.min(0).values.floor().long().clamp_min(0), uv.max(0).values.ceil().long()
+            s[lo[1]:hi[1], lo[0]:hi[0]] = True
         sils.append(s)
     hull = HullScorer(model, cams, torch.eye(4, dtype=torch.float64), sils)
     q = torch.zeros(model.n_dof, dtype=torch.float64)
     moved = _centred_on(model, q, 0, hull)
-    middle = hull.lo + 0.5 * torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
+    middle = 0.5 * (hull.body[0] + hull.body[1])
+    ijk = torch.floor((torch.tensor([-0.5, 0.5, 0.5], dtype=torch.float64) - hull.lo) / hull.voxel).long()
+    assert bool(hull.hull.reshape(hull.shape)[tuple(ijk)])  # the bystander is in the hull ...
+    assert float(hull.body[0][0]) > 0.5  # ... but not in its largest part's box
     pelvis = model.link_poses(moved[None])[0, model.link_index("pelvis"), :3, 3]
     torch.testing.assert_close(pelvis[:2], middle[:2], atol=1e-6, rtol=0)
     assert float(pelvis[2]) == pytest.approx(0.925)  # standing height kept
@@ -395,7 +400,7 @@ def test_a_free_root_is_searched_over_the_visual_hull():
     assert torch.equal(seeds[0], q) and torch.equal(seeds[1], moved)
     J = list(model.joint_names)
     lo, hi = box[J.index("pelvis_tx")]
-    extent = torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
+    extent = hull.body[1] - hull.body[0]
     assert lo < float(moved[J.index("pelvis_tx")]) < hi
     assert hi - lo == pytest.approx(float(extent[0]) + 0.6)  # the box's width and the margin, not the room's 10 m
     upper = BodyModel.from_urdf(upper_body_urdf(), node_budget=400, dtype=torch.float64)

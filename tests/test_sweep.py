@@ -259,7 +259,8 @@ def test_frames_and_evidence_once_per_session(sessions, tmp_path, monkeypatch):
 
     reads, extractions = [], []
     real_frame, real_extract = Session.frame, torchtrack.evidence.extract_evidence
-    monkeypatch.setattr(Session, "frame", lambda self, cam, k: reads.append((cam, k)) or real_frame(self, cam, k))
+    monkeypatch.setattr(Session, "frame",
+                        lambda self, cam, k, **kw: reads.append((cam, k)) or real_frame(self, cam, k, **kw))
     monkeypatch.setattr(torchtrack.evidence, "extract_evidence",
                         lambda *a, **kw: extractions.append(1) or real_extract(*a, **kw))
     a, _ = sessions

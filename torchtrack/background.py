@@ -8,8 +8,9 @@ silhouette and no outline point elsewhere) and ``background/estimate.json`` (per
 and still-filled fractions, the noise, the frames used). Look at the PNGs before tracking.
 
 A still belongs to the camera whose name begins its file name (``cam01_ext.png`` is ``cam01``'s);
-``--stills`` takes files or folders. A still of the camera's height whose width is off by less than
-1 % (taken at the calibrated width of a video resampled horizontally) is resampled to the video's.
+``--stills`` takes files or folders. A still of another size whose width and height ratios to the
+video's agree within 1 % (taken at the calibrated width of a video resampled horizontally, or at the
+full size of a video imported with ``--scale``) is resampled to the video's.
 The estimate is written only when every camera succeeded, each file atomically; an existing
 ``background/`` is replaced only with ``--overwrite``.
 """
@@ -67,10 +68,12 @@ def _read_still(path: Path, size: tuple[int, int], colour: bool = False) -> np.n
 
     w, h = a.shape[1], a.shape[0]
     if (w, h) != tuple(size):
-        if h != size[1] or abs(w - size[0]) >= MAX_RESAMPLE * size[0]:
+        # a still of the camera's view at another size: at the calibrated width of a video resampled
+        # horizontally, or at the full size of a video imported with --scale; the two ratios agree
+        rx, ry = w / size[0], h / size[1]
+        if abs(rx - ry) >= MAX_RESAMPLE * ry:
             raise TorchtrackError(path, f"the still is {w}x{h}, the camera's images {size[0]}x{size[1]}")
-        # the width of the calibrated camera, of a video resampled horizontally (torchtrack import): resample
-        a = np.asarray(Image.fromarray(a).resize((size[0], size[1]), Image.BILINEAR))
+        a = np.asarray(Image.fromarray(a).resize((size[0], size[1]), Image.BOX if rx > 1.5 else Image.BILINEAR))
     return to_float_image(a, max_value=255, colour=colour)
 
 

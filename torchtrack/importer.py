@@ -13,6 +13,11 @@ calibration of another tool (:mod:`torchtrack.camera.importers`) and a subject m
   cam01 and cam02 of a 1088-wide calibration match their extrinsics pictures resampled better than
   any crop), and the camera's ``fx`` and ``cx`` are scaled by the ratio, which the calibration's
   ``[metadata]`` and the command's output state.
+* with ``--scale S`` (0 < S < 1), the videos are re-encoded at S times their size instead (area
+  resampling, H.264 at a constant quality, colour kept) and every camera's intrinsics scaled with
+  them (``f' = f s``, ``c' = (c + 1/2) s - 1/2`` on each axis, ``s`` the exact ratio of the integer
+  sizes); the distortion, in normalised coordinates, is unchanged. Tracking cost grows with the
+  pixels a silhouette covers: a 1080x1920 portrait at ``--scale 0.5`` costs about a quarter.
 * ``model/``, the URDF's folder (the URDF and its meshes), copied.
 * ``session.toml``: the frame rate of the videos (which must agree, and whose frame counts must
   agree), or ``--fps``; no ``[initial]`` (the tracker searches the start).
@@ -49,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", required=True, help="the subject's URDF (its folder, with the meshes, is copied)")
     p.add_argument("--out", required=True, help="the session folder to write")
     p.add_argument("--fps", type=float, help="the frame rate, when the videos' is wrong")
+    p.add_argument("--scale", type=float, default=1.0,
+                   help="re-encode the videos at this fraction of their size, with the intrinsics scaled (default 1: "
+                        "copied as they are)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
 
 
@@ -79,9 +87,37 @@ def _match(cameras: tuple[str, ...], videos: dict[str, Path], folder: Path) -> d
     return out
 
 
+def _scaled_size(w: int, h: int, scale: float) -> tuple[int, int]:
+    """The even size nearest ``scale`` times ``(w, h)`` (H.264's 4:2:0 needs even sides)."""
+    return max(2, 2 * round(w * scale / 2)), max(2, 2 * round(h * scale / 2))
+
+
+def _reencode(src: Path, dst: Path, size: tuple[int, int], fps: float) -> int:
+    """Re-encode ``src`` at ``size`` (area resampling, colour kept) into ``dst``; returns the frames written."""
+    import av
+
+    from torchtrack.io.frames import _rate
+
+    n = 0
+    with av.open(str(src)) as inp, av.open(str(dst), mode="w", format="mp4") as out:
+        stream = out.add_stream("libx264", rate=_rate(fps))
+        stream.width, stream.height = size
+        stream.pix_fmt = "yuv420p"
+        stream.options = {"crf": "12", "preset": "fast"}
+        for frame in inp.decode(inp.streams.video[0]):
+            small = frame.reformat(width=size[0], height=size[1], format="yuv420p", interpolation="AREA")
+            small.pts = None
+            for packet in stream.encode(small):
+                out.mux(packet)
+            n += 1
+        for packet in stream.encode():
+            out.mux(packet)
+    return n
+
+
 def import_session(videos: str | os.PathLike, calibration: list[str], fmt: str, model: str | os.PathLike,
                    out: str | os.PathLike, *, units: str | None = None, fps: float | None = None,
-                   overwrite: bool = False) -> list[str]:
+                   overwrite: bool = False, scale: float = 1.0) -> list[str]:
     """Write the session (see the module) and return the lines that say what was decided."""
     import tomli_w
     import torch
@@ -91,6 +127,8 @@ def import_session(videos: str | os.PathLike, calibration: list[str], fmt: str, 
     from torchtrack.io.frames import FrameError, VideoReader
 
     videos, model, out = Path(videos), Path(model), Path(out)
+    if not (0 < scale <= 1):
+        raise TorchtrackError(None, f"--scale must be in (0, 1], got {scale}")
     if out.exists() and not overwrite:
         raise TorchtrackError(out, "exists; pass --overwrite to replace it")
     if not videos.is_dir():
@@ -134,17 +172,29 @@ def import_session(videos: str | os.PathLike, calibration: list[str], fmt: str, 
         fps = float(next(iter(known.values())))
     elif not (0 < fps < 10000):
         raise TorchtrackError(None, f"--fps must be positive, got {fps}")
+    if scale != 1:
+        scaled = [_scaled_size(w, h, scale) for w, h in sizes]
+        for i, ((w, h), (ws, hs)) in enumerate(zip(sizes, scaled)):
+            sx, sy = ws / w, hs / h
+            K[i, 0, 0], K[i, 0, 1], K[i, 0, 2] = K[i, 0, 0] * sx, K[i, 0, 1] * sx, (K[i, 0, 2] + 0.5) * sx - 0.5
+            K[i, 1, 1], K[i, 1, 2] = K[i, 1, 1] * sy, (K[i, 1, 2] + 0.5) * sy - 0.5
+        said.append(f"videos re-encoded at {scale:g} of their size ({sizes[0][0]}x{sizes[0][1]} -> "
+                    f"{scaled[0][0]}x{scaled[0][1]}), intrinsics scaled")
+        sizes = scaled
     rig = Cameras(rig.names, K, rig.dist, None, rig.t, torch.tensor(sizes), rvec=rig.rvec, dtype=torch.float64)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         (tmp / "videos").mkdir()
-        for cam, src in pairs.items():
-            shutil.copyfile(src, tmp / "videos" / f"{cam}.mp4")
+        for i, (cam, src) in enumerate(pairs.items()):
+            if scale == 1:
+                shutil.copyfile(src, tmp / "videos" / f"{cam}.mp4")
+            elif _reencode(src, tmp / "videos" / f"{cam}.mp4", sizes[i], fps) != counts[cam]:
+                raise TorchtrackError(src, f"re-encoding gave another frame count than the video's {counts[cam]}")
         save_calibration(rig, tmp / "calibration.toml", metadata={
             "imported_from": [Path(f).name for f in calibration], "format": fmt, "units": "m",
-            **({"resampled": said} if said else {}),
+            **({"resampled": said} if said else {}), **({"scale": scale} if scale != 1 else {}),
         })
         shutil.copytree(model.parent, tmp / "model", ignore=shutil.ignore_patterns(".*", "__pycache__"))
         doc = {"session": {"name": out.name, "fps": fps}, "model": {"urdf": f"model/{model.name}"}}
@@ -162,7 +212,7 @@ def import_session(videos: str | os.PathLike, calibration: list[str], fmt: str, 
 
 def run_from_args(args: argparse.Namespace) -> int:
     said = import_session(args.videos, args.calibration, args.from_format, args.model, args.out, units=args.units,
-                          fps=args.fps, overwrite=args.overwrite)
+                          fps=args.fps, overwrite=args.overwrite, scale=args.scale)
     for line in said:
         print(line)
     print(f"wrote {args.out}; next: torchtrack background {args.out} --stills <pictures of the empty views>")

@@ -263,8 +263,8 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
     again with the rest of the pose kept (:func:`~torchtrack.search.reacquire_part`), greedily, one
     limb after another while each fits better (two limbs may both be wrong), and the pose found is
     taken when it explains the silhouettes.
-    Otherwise the search is tried again after ``[search] retry_frames`` times the number of failures
-    in a row, and the element keeps its status: the check triggers a search and is no verdict, since
+    Otherwise the search is tried again after ``[search] retry_frames`` times ``2^(n - 1)`` frames, ``n``
+    the failures in a row, and the element keeps its status: the check triggers a search and is no verdict, since
     a silhouette may hold more than the subject (a shadow, a chair).
 
     Only the elements ``rows`` are checked (default all): with hypotheses, the best of each session,
@@ -315,8 +315,8 @@ def explain(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], 
                 status[b] = "lost"
                 notes[b].append(f"{part}: searched again one frame after the last search")
         else:  # the check triggers a search, it is no verdict: a silhouette may hold more than the subject
-            tries = memory.failed_again(b, -1)
-            memory.failed(b, -1, k + S.retry_frames * tries)
+            tries = memory.failed_again(b, -1)  # doubling back-off: a silhouette with more than the subject in
+            memory.failed(b, -1, k + S.retry_frames * 2 ** min(tries - 1, 20))  # it is searched rarely
             event.update(part=", ".join(names[p] for p in best[0]) if best is not None else "", event="search failed",
                          score=round(score, 5))
             notes[b].append(f"{100 * before:.0f}% of the silhouette unexplained; no limb's search explains it")

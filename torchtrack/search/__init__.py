@@ -478,11 +478,12 @@ def _root_translation(model, q: torch.Tensor, part: int, hull: HullScorer):
 
 def _centred_on(model, q: torch.Tensor, part: int, hull: HullScorer) -> torch.Tensor | None:
     """``q`` (D,) with the root's prismatic joints moved so that ``part``'s link origin is over the middle
-    of the hull's box (its height kept), or None when no prismatic joint moves it."""
+    of the box of the hull's largest part (:attr:`HullScorer.body`, its height kept), or None when no
+    prismatic joint moves it."""
     x, pris, A = _root_translation(model, q, part, hull)
     if not pris:
         return None
-    delta = hull.lo + 0.5 * torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel - x
+    delta = 0.5 * (hull.body[0] + hull.body[1]) - x
     delta[2] = 0.0
     out = q.clone()
     out[pris] += torch.linalg.lstsq(A, delta[:, None]).solution[:, 0]
@@ -495,11 +496,12 @@ ROOT_BOX_MARGIN_M = 0.3
 
 def _root_box(model, q: torch.Tensor, part: int, hull: HullScorer):
     """Seeds (the guess and the guess moved over the hull's middle, (S, D)) and the bounds of the root's
-    prismatic joints ``{joint: (lo, hi)}`` that keep ``part`` over the hull's box (plus a margin)."""
+    prismatic joints ``{joint: (lo, hi)}`` that keep ``part`` over the box of the hull's largest part
+    (plus a margin)."""
     moved = _centred_on(model, q, part, hull)
     if moved is None:
         return q[None], None
-    extent = torch.tensor(hull.shape, dtype=torch.float64) * hull.voxel
+    extent = hull.body[1] - hull.body[0]
     _, pris, A = _root_translation(model, moved, part, hull)
     box = {}
     for i, j in enumerate(pris):

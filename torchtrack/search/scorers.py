@@ -303,6 +303,19 @@ def _volume_samples(mesh, spacing: float, rng: np.random.Generator, cap: int) ->
     return inside[rng.permutation(len(inside))[:cap]]
 
 
+def _largest_part_box(hull: torch.Tensor, lo: torch.Tensor, voxel: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """World box (lo, hi) of the largest 26-connected part of a voxel grid (the whole grid when empty)."""
+    from scipy import ndimage
+
+    grid = hull.numpy()
+    labels, n = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    if n == 0:
+        return lo.clone(), lo + torch.tensor(grid.shape, dtype=torch.float64) * voxel
+    big = 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
+    idx = torch.as_tensor(np.argwhere(labels == big), dtype=torch.float64)
+    return lo + idx.amin(0) * voxel, lo + (idx.amax(0) + 1) * voxel
+
+
 class HullScorer:
     """Scores many poses at once against the visual hull of the observed silhouettes.
 
@@ -368,6 +381,9 @@ class HullScorer:
         hull = inside.reshape(self.shape)
         self.hull = hull.flatten()
         self.size = float(self.hull.sum())
+        #: world box ``(lo, hi)`` of the hull's largest 26-connected part, the subject's: where other
+        #: silhouettes coincide (a bystander or a ghost seen by some cameras) the hull has smaller parts
+        self.body = _largest_part_box(hull, lo, float(voxel))
         dist = ndimage.distance_transform_edt(~hull.numpy())
         outside = torch.as_tensor(1.0 + np.minimum(dist, _HULL_FAR) / 2.0, dtype=torch.float32).flatten()
         self._weight = torch.where(self.hull, -1.0, outside)
