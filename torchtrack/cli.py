@@ -143,15 +143,22 @@ def _cmd_calibration_import(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    if args.real is not None:
+        from torchtrack.demo_real import run_real_demo
+
+        run_real_demo(args.real or None, args.workdir or "torchtrack-real-demo", frames=args.frames,
+                      threads=args.threads)
+        return 0
     from torchtrack.demo import run_demo
 
-    run_demo(args.workdir, frames=args.frames, size=tuple(args.size), config_path=args.config)
+    run_demo(args.workdir or "torchtrack-demo", frames=args.frames or 120, size=tuple(args.size),
+             config_path=args.config)
     return 0
 
 
 _COMMAND_MODULES = {"import": "torchtrack.importer"}  # commands whose module is not torchtrack.<name>
 
-_CONFIG_HELP = "TOML config, or a shipped config by name (default, fast); defaults when omitted"
+_CONFIG_HELP = "TOML config, or a shipped config by name (default, fast, filmed); defaults when omitted"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -211,11 +218,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="where to write the JSON (default RESULTS/eval.json)")
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("demo", help="render, track and evaluate the paper's groove experiment")
-    p.add_argument("--workdir", default="torchtrack-demo", help="folder for the session, results and figure")
-    p.add_argument("--frames", type=int, default=120)
+    p = sub.add_parser("demo", help="render, track and evaluate the paper's groove experiment (--real: track "
+                                    "Pose2Sim's filmed demo end to end)")
+    p.add_argument("--workdir", help="folder for the session, results and figure (default torchtrack-demo, or "
+                                     "torchtrack-real-demo with --real)")
+    p.add_argument("--frames", type=int, help="frames (default 120; with --real, all 100)")
     p.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"))
     p.add_argument("--config", help=_CONFIG_HELP)
+    p.add_argument("--real", nargs="?", const="", metavar="PATH",
+                   help="import, model, track and export Pose2Sim's filmed demo (default PATH: the repository's "
+                        "data/pose2sim-demo)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads, with --real (default 1)")
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("calibration", help="calibration files: import another tool's")

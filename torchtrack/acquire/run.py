@@ -43,20 +43,24 @@ __all__ = ["acquire", "observed_outlines", "select_frames", "add_arguments", "ru
 DEFAULT_FRAMES = 30
 
 
-def observed_outlines(session, frames) -> tuple[torch.Tensor, np.ndarray]:
+def observed_outlines(session, frames, evidence=None) -> tuple[torch.Tensor, np.ndarray]:
     """Signed distance maps of the observed silhouettes' outlines.
 
     Args:
         session: an opened session.
         frames: the T frame numbers.
+        evidence: the :class:`~torchtrack.config.EvidenceSettings` of the background subtraction
+            (threshold, colour, shadows; default its defaults).
 
     Returns:
         ``sdt: (T, C, H, W)`` float16 (pixels; infinite where a camera saw no silhouette or beyond
         64 px of its box; half precision keeps 0.02 px near the outline, where the fit samples it) and
         ``area: (T, C)`` silhouette areas (pixels).
     """
-    from torchtrack.evidence.silhouette import BackgroundModel, subtract_background
+    from torchtrack.config import EvidenceSettings
+    from torchtrack.evidence.silhouette import subtract_background
 
+    ev = EvidenceSettings() if evidence is None else evidence
     C = len(session.camera_names)
     W = max(session.camera_size(c)[0] for c in range(C))
     H = max(session.camera_size(c)[1] for c in range(C))
@@ -64,9 +68,7 @@ def observed_outlines(session, frames) -> tuple[torch.Tensor, np.ndarray]:
     area = np.zeros((len(frames), C))
     bgs = []
     for c in range(C):
-        bg = session.background(c)
-        bgs.append(None if bg is None else BackgroundModel.from_images(torch.from_numpy(bg),
-                                                                      known=session.background_known(c)))
+        bgs.append(_background_model(session, c, ev))
     for i, k in enumerate(frames):
         for c in range(C):
             if session.has_masks:
@@ -74,12 +76,24 @@ def observed_outlines(session, frames) -> tuple[torch.Tensor, np.ndarray]:
             elif bgs[c] is None:
                 raise SessionError(session.root, f"camera {session.camera_names[c]!r} has no background and no masks")
             else:
-                _, m = subtract_background(torch.from_numpy(session.frame(c, int(k))), bgs[c])
+                _, m = subtract_background(torch.from_numpy(session.frame(c, int(k), colour=ev.colour)), bgs[c])
                 mask = m.numpy()
             h, w = mask.shape
             area[i, c] = float(mask.sum())
             sdt[i, c, :h, :w] = torch.from_numpy(signed_outline_distance(mask))
     return sdt, area
+
+
+def _background_model(session, c: int, ev):
+    """Camera ``c``'s :class:`~torchtrack.evidence.BackgroundModel` under the evidence settings ``ev``, or None."""
+    from torchtrack.evidence.silhouette import BackgroundModel
+
+    bg = session.background(c, colour=ev.colour)
+    if bg is None:
+        return None
+    known = session.background_known(c)
+    return BackgroundModel.from_images(torch.from_numpy(bg).float(), k_sigma=ev.k_sigma, margin=ev.margin,
+                                       shadow=ev.shadow, known=None if known is None else torch.from_numpy(known))
 
 
 def select_frames(q: np.ndarray, n: int, candidates: np.ndarray | None = None) -> np.ndarray:
@@ -109,13 +123,12 @@ def select_frames(q: np.ndarray, n: int, candidates: np.ndarray | None = None) -
     return np.sort(np.array(chosen))
 
 
-def _track(session_dir, urdf: Path, end: int, workdir: Path, tag: str) -> tuple[np.ndarray, list[str]]:
-    """Track frames ``0..end`` with the model ``urdf``: joint values (end, D) and per-frame status."""
-    from torchtrack.config import TrackerConfig
+def _track(session_dir, urdf: Path, end: int, workdir: Path, tag: str, config) -> tuple[np.ndarray, list[str]]:
+    """Track frames ``0..end`` with the model ``urdf`` under ``config``: joint values (end, D) and per-frame status."""
     from torchtrack.io.results import read_joints_csv
     from torchtrack.pipeline import track_sessions
 
-    config = TrackerConfig().replace(output={"progress": False, "tensorboard": False})
+    config = config.replace(output={"progress": False, "tensorboard": False})
     out = workdir / f"track-{tag}"
     (info,) = track_sessions([session_dir], [out], config, frames=(0, end), model=urdf, dtype=torch.float32)
     joints = read_joints_csv(out / "joints.csv", error=TorchtrackError)
@@ -148,23 +161,18 @@ def _write_atomic(out: Path, overwrite: bool, fill) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _searched_start(session, model, cameras, root) -> torch.Tensor:
+def _searched_start(session, model, cameras, root, cfg) -> torch.Tensor:
     """(D,) frame 0's pose by the pose search (:func:`~torchtrack.search.find_start`) on its silhouettes."""
-    from torchtrack.config import TrackerConfig
-    from torchtrack.evidence import BackgroundModel
     from torchtrack.evidence.silhouette import subtract_background
     from torchtrack.search import find_start
 
-    cfg = TrackerConfig()
     sils = []
-    for c in session.camera_names:
+    for c in range(len(session.camera_names)):
         if session.has_masks:
             sils.append(torch.as_tensor(session.mask(c, 0)) > 0.5)
             continue
-        bg = BackgroundModel.from_images(torch.from_numpy(session.background(c)).float(),
-                                         k_sigma=cfg.evidence.k_sigma, margin=cfg.evidence.margin,
-                                         known=session.background_known(c))
-        sils.append(subtract_background(torch.from_numpy(session.frame(c, 0)).float(), bg)[1])
+        frame = torch.from_numpy(session.frame(c, 0, colour=cfg.evidence.colour)).float()
+        sils.append(subtract_background(frame, _background_model(session, c, cfg.evidence))[1])
     q, _ = find_start(model, cameras, root, sils, cfg.search, None, mode="search")
     return q.to(torch.float64)
 
@@ -180,6 +188,7 @@ def acquire(
     n_frames: int = DEFAULT_FRAMES,
     rounds: int = 1,
     settings: FitSettings | None = None,
+    config=None,
     progress: bool = True,
 ) -> dict:
     """Estimate the subject's model from a session's images and write it to ``out``.
@@ -194,15 +203,19 @@ def acquire(
         n_frames: how many frames of the range are used (farthest apart in joint space).
         rounds: track-then-fit rounds.
         settings: the fit's settings (default :class:`~torchtrack.acquire.fit.FitSettings`).
+        config: the :class:`~torchtrack.config.TrackerConfig` of the tracking and the background
+            subtraction (default its defaults; ``configs/filmed.toml`` for colour footage).
         progress: print one line per step.
 
     Returns:
         The content of ``acquire.json``.
     """
+    from torchtrack.config import TrackerConfig
     from torchtrack.io import open_session
     from torchtrack.model import BodyModel
 
     settings = FitSettings() if settings is None else settings
+    config = TrackerConfig() if config is None else config
     t_start, cpu_start = time.perf_counter(), time.process_time()
     out = Path(out)
     if out.exists() and not overwrite:
@@ -236,11 +249,11 @@ def acquire(
         if start == 0:
             # a first shape from frame 0, whose pose [initial] gives: the tracker then keeps the limbs
             t0 = time.perf_counter()
-            sdt0, _ = observed_outlines(session, [0])
+            sdt0, _ = observed_outlines(session, [0], config.evidence)
             if session.initial:
                 q_init = torch.as_tensor(session.initial_q(), dtype=torch.float64)[None]
             else:  # no [initial]: the pose search finds frame 0's pose with the template
-                q_init = _searched_start(session, model, cameras, root)[None]
+                q_init = _searched_start(session, model, cameras, root, config)[None]
             quick = dataclasses.replace(
                 settings, rounds=min(settings.rounds, 3), iterations=min(settings.iterations, 20)
             )
@@ -253,7 +266,7 @@ def acquire(
         used = None
         for rnd in range(max(1, rounds)):
             t0 = time.perf_counter()
-            q_track, status = _track(session.root, urdf, end, work, str(rnd))
+            q_track, status = _track(session.root, urdf, end, work, str(rnd), config)
             timings["tracking_s"] += time.perf_counter() - t0
             if used is None:
                 ok = np.array([s != "lost" for s in status])
@@ -262,7 +275,7 @@ def acquire(
                     ok[start:end] = True
                 used = select_frames(q_track, n_frames, ok)
                 t0 = time.perf_counter()
-                sdt, area = observed_outlines(session, used)
+                sdt, area = observed_outlines(session, used, config.evidence)
                 timings["outlines_s"] += time.perf_counter() - t0
             q0 = torch.as_tensor(q_track[used], dtype=torch.float64)
             t0 = time.perf_counter()
@@ -355,6 +368,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--silhouette-weight", type=float, default=FitSettings.silhouette_weight,
                    help="weight of the soft-silhouette term in the fit's last round (default "
                         f"{FitSettings.silhouette_weight:g}: outlines only)")
+    p.add_argument("--config", help="TOML config of the tracking and the background subtraction, or a shipped "
+                                     "config by name (default, fast, filmed); defaults when omitted")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
 
 
@@ -366,11 +381,14 @@ def run_from_args(args: argparse.Namespace) -> int:
         raise TorchtrackError(None, f"--n-frames must be at least 1, got {args.n_frames}")
     if not (math.isfinite(args.silhouette_weight) and args.silhouette_weight >= 0):
         raise TorchtrackError(None, f"--silhouette-weight must be >= 0, got {args.silhouette_weight}")
+    from torchtrack.config import load_config
+
+    config = load_config(args.config)  # validated before any work starts
     torch.set_num_threads(args.threads)
     info = acquire(
         args.session, args.out, frames=None if args.frames is None else tuple(args.frames),
         template=args.template, symmetric=args.symmetric, overwrite=args.overwrite, n_frames=args.n_frames,
-        settings=FitSettings(silhouette_weight=args.silhouette_weight),
+        settings=FitSettings(silhouette_weight=args.silhouette_weight), config=config,
     )
     for name, p in info["parts"].items():
         flag = "" if p["estimated"] else "  (not estimated: template kept)"

@@ -25,9 +25,11 @@ returns a background image with a mask of the pixels it knows:
    the silhouettes. Where the subject passes so often that no value holds most frames, a still's
    value is taken when more frames show it than any other.
 
-Colour frames ``(N, 3, H, W)`` are decided on their luminance; the plate then takes each pixel's
-colour from where its luminance came: the per-channel median of the frames, or the still's colour
-under the same exposure match.
+Colour frames ``(N, 3, H, W)`` are decided on their luminance, except that a still's difference
+counts towards a ghost only where it changes the colour, not where it only scales it (light that
+moved between the still and the frames: a reflection on a glossy floor, a shadow); the plate then
+takes each pixel's colour from where its luminance came: the per-channel median of the frames, or
+the still's colour under the same exposure match.
 
 Unknown pixels make no silhouette (:class:`~torchtrack.evidence.silhouette.BackgroundModel`'s
 ``known``), and no outline point is taken next to them.
@@ -113,6 +115,16 @@ def _luminance(img: np.ndarray) -> np.ndarray:
     return (0.299 * img[..., 0, :, :] + 0.587 * img[..., 1, :, :] + 0.114 * img[..., 2, :, :]).astype(np.float32)
 
 
+def _changes_colour(a: np.ndarray, b: np.ndarray, tol: float, light: tuple[float, float] = (0.5, 1.5)) -> np.ndarray:
+    """(H, W) bool: where RGB ``a`` (3, H, W) is not ``b`` under a brightness scale within ``light``: the
+    chromaticity distortion of :mod:`torchtrack.evidence.silhouette`'s shadow test exceeds ``tol``, or the
+    brightness distortion lies outside the range."""
+    bb = (b * b).sum(0)
+    scale = (a * b).sum(0) / np.maximum(bb, 1e-12)
+    distortion = np.abs(a - scale * b).max(0)
+    return (distortion > tol) | (scale < light[0]) | (scale > light[1]) | (bb <= (3.0 * tol) ** 2)
+
+
 def _median_over_frames(frames: np.ndarray, rows: int = 64) -> np.ndarray:
     """The per-pixel median over axis 0 of (N, ..., H, W), a band of rows at a time (bounded temporaries)."""
     out = np.empty(frames.shape[1:], dtype=np.float32)
@@ -158,6 +170,7 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
     if f.ndim != 3 or f.shape[0] < 3:
         raise ValueError(f"frames must be (N >= 3, H, W) or (N >= 3, 3, H, W), got shape {np.shape(frames)}")
     median = _median_over_frames(f)
+    median_rgb = _median_over_frames(rgb) if colour else None
     # where each pixel's value comes from: -1 the frames' median, i the i-th still
     source = np.full(median.shape, -1, dtype=np.int64)
     gains = []
@@ -185,7 +198,10 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
             raise ValueError(f"a still of shape {s.shape} does not match the frames' {median.shape}")
         s, gain, offset = _match_exposure(s, median)
         gains.append((gain, offset))
-        differs = ndimage.binary_opening(np.abs(s - median) > tol, structure=np.ones((3, 3), bool))
+        differs = np.abs(s - median) > tol
+        if colour:  # a change of light (a reflection, a shadow) scales the colour; a ghost changes it
+            differs &= _changes_colour(np.clip(gain * np.asarray(still, np.float32) + offset, 0, 1), median_rgb, tol)
+        differs = ndimage.binary_opening(differs, structure=np.ones((3, 3), bool))
         labels, n = ndimage.label(differs)
         if n == 0:
             continue
@@ -215,7 +231,7 @@ def estimate_plate(frames: np.ndarray, stills: Sequence[np.ndarray] = (), *, k_s
         seen |= better
     known = (agree >= min_agree) | ghost | seen
     if colour:
-        background = _median_over_frames(rgb)
+        background = median_rgb
         for i, (gain, offset) in enumerate(gains):
             at = source == i
             if at.any():
