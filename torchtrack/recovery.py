@@ -124,7 +124,12 @@ class LossMemory:
     def found(self, b: int, p: int) -> int:
         """Forget the part's loss; returns the frame it was lost at."""
         self._retry.pop((b, p), None)
+        self._tries.pop((b, p), None)
         return self._since.pop((b, p), -1)
+
+
+#: A lost part's search that keeps failing is retried after ``retry_frames`` times 1, 2, then 4 frames.
+MAX_BACKOFF_DOUBLINGS = 2
 
 
 def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str], support: torch.Tensor,
@@ -140,7 +145,8 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
     ``[search] start_q_std`` for the joints; an element all of whose lost parts were found is
     tracked again at this frame, unless a part was also re-acquired at the frame before (it was lost
     again at once: the frame still counts as lost).
-    A failed search is tried again ``[search] retry_frames`` later. Only the elements ``rows`` are
+    A failed search is tried again ``[search] retry_frames`` later, then after twice and four times
+    that when it keeps failing (:data:`MAX_BACKOFF_DOUBLINGS`). Only the elements ``rows`` are
     searched (default all): with hypotheses, the best of each session; a lost hypothesis beside it
     loses its weight instead.
 
@@ -188,7 +194,10 @@ def reacquire(tracker, state: EKFState, P_start: torch.Tensor, status: list[str]
                     remaining.append(p)
             else:
                 event.update(event="search failed")
-                memory.failed(b, p, k + S.retry_frames)
+                # retried after retry_frames, then twice and four times that: a part that stays hidden (or
+                # that the model cannot fit) costs a search every few frames, not every frame
+                tries = memory.failed_again(b, p)
+                memory.failed(b, p, k + S.retry_frames * 2 ** min(tries - 1, MAX_BACKOFF_DOUBLINGS))
                 remaining.append(p)
             events[b].append(event)
         if not remaining and not any("update refused" in n for n in notes[b]):
