@@ -90,6 +90,8 @@ def main() -> int:
     ap.add_argument("--no-symmetric", action="store_true", help="left and right parts get their own lengths")
     ap.add_argument("--acquire-from", help="acquire from this protocol's session instead of the 'acquire' protocol")
     ap.add_argument("--rig", default="orthogonal3", help="the sessions' rig")
+    ap.add_argument("--skip-template", action="store_true",
+                    help="do not track with the template (lost nearly every frame, and slow for it)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -137,8 +139,9 @@ def main() -> int:
     for protocol in args.track:
         s = session(protocol, args.track_frames)
         print(f"\n{s.name}:")
-        for label, tag, urdf in (("subject's own", "own", subject_asset(protocol)),
-                                 ("acquired", "acquired", model_dir / "subject.urdf"), ("template", "template", None)):
+        models = [("subject's own", "own", subject_asset(protocol)),
+                  ("acquired", "acquired", model_dir / "subject.urdf")]
+        for label, tag, urdf in models + ([] if args.skip_template else [("template", "template", None)]):
             out = args.work / f"track-{s.name}-{tag}-{model_dir.name}"
             track_sessions([s], [out], config, overwrite=True, model=urdf)
             print(f"  {label:>14}: {tip_errors(s, out)}")
