@@ -379,3 +379,13 @@ def test_batch_and_sweep_take_a_model(tmp_path):
     assert parser.parse_args(["sweep", "s.toml", "--model", "m.urdf"]).model == "m.urdf"
     with pytest.raises(TorchtrackError, match="model URDF not found"):
         run_batch(tmp_path, tmp_path / "out", model=tmp_path / "missing.urdf")
+
+
+def test_acquire_refuses_a_negative_silhouette_weight_and_an_unknown_config(tmp_path, capsys):
+    from torchtrack.cli import main
+
+    for extra, said in ((["--silhouette-weight", "-1"], "--silhouette-weight"), (["--config", "nosuch"], "nosuch")):
+        assert main(["acquire", str(tmp_path / "s"), "--out", str(tmp_path / "m"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert said in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "m").exists()
