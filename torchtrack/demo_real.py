@@ -6,10 +6,10 @@ plate, a Qualisys calibration and one still per camera taken with the subject el
 
 1. ``torchtrack import`` of the trial's videos at ``scale`` of their size, with the Qualisys calibration;
 2. ``torchtrack background`` from the frames and the stills (nobody filmed the empty room);
-3. ``torchtrack acquire`` of the subject's model from the trial's first ``acquire_frames`` frames,
-   starting from the full-body template (the static trial shows the subject standing still, which
-   reveals no joint centre along a limb; the trial's lunges do; acquiring tracks those frames with
-   the template first, most of the step's cost);
+3. ``torchtrack acquire`` of the subject's model from the trial (its first ``acquire_frames`` frames,
+   default all), starting from the full-body template (the static trial shows the subject standing
+   still, which reveals no joint centre along a limb; the trial's lunges do; acquiring tracks those
+   frames with the template first, most of the step's cost);
 4. ``torchtrack track`` with the acquired model and ``configs/filmed.toml`` (colour, shadows), the start
    found by the pose search, exported to TRC, MOT and BVH;
 5. ``torchtrack playback`` overlays for every camera;
@@ -155,7 +155,7 @@ def silhouette_agreement(session_dir, result_dir, model_path, config=None, *, ma
 
 
 def run_real_demo(footage: str | Path | None = None, workdir: str | Path = "torchtrack-real-demo", *,
-                  scale: float = 0.5, frames: int | None = None, acquire_frames: int = 50,
+                  scale: float = 0.5, frames: int | None = None, acquire_frames: int | None = None,
                   threads: int = 1) -> dict:
     """Run the filmed demo end to end (module docstring) under ``workdir``; returns what it prints as a dict.
 
@@ -164,7 +164,9 @@ def run_real_demo(footage: str | Path | None = None, workdir: str | Path = "torc
         workdir: the folder for the session, the model and the results (replaced step by step).
         scale: the videos' import scale.
         frames: track only the first this many frames (default all).
-        acquire_frames: acquire the model from the first this many frames.
+        acquire_frames: acquire the model from the first this many frames (default: those tracked). From
+            the first 50 of the 100 the model tracked worse (12 frames tracked against 20, IoU 0.30-0.46
+            against 0.41-0.68): the template lost most of them, and 6 frames were left to fit.
         threads: torch CPU threads.
     """
     from torchtrack.acquire import acquire
@@ -212,7 +214,8 @@ def run_real_demo(footage: str | Path | None = None, workdir: str | Path = "torc
         print(f"  {cam}: {100 * r['known_fraction']:.1f}% known, {100 * r['filled_from_stills_fraction']:.1f}% "
               "from its still")
     n = None if frames is None else (0, int(frames))
-    first = (0, min(int(acquire_frames), int(frames) if frames is not None else int(acquire_frames)))
+    limits = [int(v) for v in (acquire_frames, frames) if v is not None]
+    first = (0, min(limits)) if limits else None
     info = step("acquire", lambda: acquire(session, model_dir, frames=first, overwrite=True, n_frames=20,
                                            config=config, progress=False))
     print("  outline residual per camera: " + ", ".join(f"{c} {r:.2f} px" for c, r in info["residual_px"].items()))
