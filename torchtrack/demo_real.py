@@ -164,9 +164,8 @@ def run_real_demo(footage: str | Path | None = None, workdir: str | Path = "torc
         workdir: the folder for the session, the model and the results (replaced step by step).
         scale: the videos' import scale.
         frames: track only the first this many frames (default all).
-        acquire_frames: acquire the model from the first this many frames (default: those tracked). From
-            the first 50 of the 100 the model tracked worse (12 frames tracked against 20, IoU 0.30-0.46
-            against 0.41-0.68): the template lost most of them, and 6 frames were left to fit.
+        acquire_frames: acquire the model from the first this many frames (default: all that are
+            tracked; the template loses most frames, and the fit takes only those it tracked).
         threads: torch CPU threads.
     """
     from torchtrack.acquire import acquire
