@@ -102,9 +102,8 @@ def silhouette_agreement(session_dir, result_dir, model_path, config=None, *, ma
     import torch.nn.functional as F
 
     from torchtrack.acquire.fit import signed_outline_distance
-    from torchtrack.acquire.run import _background_model
     from torchtrack.config import TrackerConfig
-    from torchtrack.evidence.silhouette import dilate_box, erode3, subtract_background
+    from torchtrack.evidence.silhouette import dilate_box, erode3, session_background_model, subtract_background
     from torchtrack.io import open_session
     from torchtrack.io.results import read_joints_csv
     from torchtrack.model import BodyModel
@@ -119,7 +118,7 @@ def silhouette_agreement(session_dir, result_dir, model_path, config=None, *, ma
     cams = session.cameras.to(dtype=torch.float64)
     root = torch.as_tensor(session.root_pose(), dtype=torch.float64)
     soft = SoftRasterSettings(sigma_px=0.5 / scale, raster_scale=scale)
-    bgs = [_background_model(session, c, config.evidence) for c in range(len(cams))]
+    bgs = [session_background_model(session, c, config.evidence) for c in range(len(cams))]
     frames = np.asarray(joints.frames, dtype=np.int64)
     C = len(cams)
     iou, res, fp = (np.zeros((len(frames), C)) for _ in range(3))

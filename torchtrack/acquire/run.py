@@ -58,7 +58,7 @@ def observed_outlines(session, frames, evidence=None) -> tuple[torch.Tensor, np.
         ``area: (T, C)`` silhouette areas (pixels).
     """
     from torchtrack.config import EvidenceSettings
-    from torchtrack.evidence.silhouette import subtract_background
+    from torchtrack.evidence.silhouette import session_background_model, subtract_background
 
     ev = EvidenceSettings() if evidence is None else evidence
     C = len(session.camera_names)
@@ -68,7 +68,7 @@ def observed_outlines(session, frames, evidence=None) -> tuple[torch.Tensor, np.
     area = np.zeros((len(frames), C))
     bgs = []
     for c in range(C):
-        bgs.append(_background_model(session, c, ev))
+        bgs.append(session_background_model(session, c, ev))
     for i, k in enumerate(frames):
         for c in range(C):
             if session.has_masks:
@@ -82,18 +82,6 @@ def observed_outlines(session, frames, evidence=None) -> tuple[torch.Tensor, np.
             area[i, c] = float(mask.sum())
             sdt[i, c, :h, :w] = torch.from_numpy(signed_outline_distance(mask))
     return sdt, area
-
-
-def _background_model(session, c: int, ev):
-    """Camera ``c``'s :class:`~torchtrack.evidence.BackgroundModel` under the evidence settings ``ev``, or None."""
-    from torchtrack.evidence.silhouette import BackgroundModel
-
-    bg = session.background(c, colour=ev.colour)
-    if bg is None:
-        return None
-    known = session.background_known(c)
-    return BackgroundModel.from_images(torch.from_numpy(bg).float(), k_sigma=ev.k_sigma, margin=ev.margin,
-                                       shadow=ev.shadow, known=None if known is None else torch.from_numpy(known))
 
 
 def select_frames(q: np.ndarray, n: int, candidates: np.ndarray | None = None) -> np.ndarray:
@@ -163,7 +151,7 @@ def _write_atomic(out: Path, overwrite: bool, fill) -> None:
 
 def _searched_start(session, model, cameras, root, cfg) -> torch.Tensor:
     """(D,) frame 0's pose by the pose search (:func:`~torchtrack.search.find_start`) on its silhouettes."""
-    from torchtrack.evidence.silhouette import subtract_background
+    from torchtrack.evidence.silhouette import session_background_model, subtract_background
     from torchtrack.search import find_start
 
     sils = []
@@ -172,7 +160,7 @@ def _searched_start(session, model, cameras, root, cfg) -> torch.Tensor:
             sils.append(torch.as_tensor(session.mask(c, 0)) > 0.5)
             continue
         frame = torch.from_numpy(session.frame(c, 0, colour=cfg.evidence.colour)).float()
-        sils.append(subtract_background(frame, _background_model(session, c, cfg.evidence))[1])
+        sils.append(subtract_background(frame, session_background_model(session, c, cfg.evidence))[1])
     q, _ = find_start(model, cameras, root, sils, cfg.search, None, mode="search")
     return q.to(torch.float64)
 

@@ -117,12 +117,14 @@ def _luminance(img: np.ndarray) -> np.ndarray:
 
 def _changes_colour(a: np.ndarray, b: np.ndarray, tol: float, light: tuple[float, float] = (0.5, 1.5)) -> np.ndarray:
     """(H, W) bool: where RGB ``a`` (3, H, W) is not ``b`` under a brightness scale within ``light``: the
-    chromaticity distortion of :mod:`torchtrack.evidence.silhouette`'s shadow test exceeds ``tol``, or the
-    brightness distortion lies outside the range."""
-    bb = (b * b).sum(0)
-    scale = (a * b).sum(0) / np.maximum(bb, 1e-12)
-    distortion = np.abs(a - scale * b).max(0)
-    return (distortion > tol) | (scale < light[0]) | (scale > light[1]) | (bb <= (3.0 * tol) ** 2)
+    chromaticity distortion of the shadow test (:func:`~torchtrack.evidence.silhouette.colour_distortions`)
+    exceeds ``tol``, the brightness distortion lies outside the range, or ``b`` is too dark to tell."""
+    import torch
+
+    from torchtrack.evidence.silhouette import colour_distortions
+
+    scale, distortion, bright = (v.numpy() for v in colour_distortions(torch.from_numpy(a), torch.from_numpy(b), tol))
+    return (distortion > tol) | (scale < light[0]) | (scale > light[1]) | ~bright
 
 
 def _median_over_frames(frames: np.ndarray, rows: int = 64) -> np.ndarray:

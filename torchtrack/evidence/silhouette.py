@@ -54,6 +54,8 @@ __all__ = [
     "open_close3",
     "remove_small_components",
     "luminance",
+    "colour_distortions",
+    "session_background_model",
 ]
 
 Roi = tuple[int, int, int, int]
@@ -417,16 +419,34 @@ def subtract_background(
     return diff, mask
 
 
+def colour_distortions(x: torch.Tensor, b: torch.Tensor, threshold: float):
+    """Horprasert et al.'s distortions of RGB images ``x`` from ``b`` (3, H, W): the brightness distortion
+    ``a = x.b / b.b``, the chromaticity distortion ``max_c |x_c - a b_c|``, both (H, W), and where ``b`` is
+    bright enough (``|b|`` over three ``threshold``) for its chromaticity to count."""
+    bb = (b * b).sum(0)
+    a = (x * b).sum(0) / bb.clamp_min(1e-12)
+    return a, (x - a * b).abs().amax(0), bb > (3.0 * threshold) ** 2
+
+
 def _shadow_suppressed(x: torch.Tensor, b: torch.Tensor, d: torch.Tensor, shadow: tuple[float, float],
                        threshold: float) -> torch.Tensor:
     """The difference ``d`` (H, W) with the pixels whose brightness distortion lies in ``shadow`` compared with
-    the scaled background ``a B`` (module docstring). Too dark a background (``|B|`` under three thresholds)
-    has no reliable chromaticity and keeps its difference."""
-    bb = (b * b).sum(0)
-    a = (x * b).sum(0) / bb.clamp_min(1e-12)
-    scaled = (x - a * b).abs().amax(0)
-    lit = (a >= shadow[0]) & (a <= shadow[1]) & (bb > (3.0 * threshold) ** 2)
+    the scaled background ``a B`` (module docstring). Too dark a background has no reliable chromaticity
+    and keeps its difference."""
+    a, scaled, bright = colour_distortions(x, b, threshold)
+    lit = (a >= shadow[0]) & (a <= shadow[1]) & bright
     return torch.where(lit, torch.minimum(scaled, d), d)
+
+
+def session_background_model(session, cam: int, evidence) -> BackgroundModel | None:
+    """Camera ``cam``'s :class:`BackgroundModel` of an opened session under the evidence settings ``evidence``
+    (threshold, colour, shadows, known pixels), or None when the session has no plate for it."""
+    bg = session.background(cam, colour=evidence.colour)
+    if bg is None:
+        return None
+    known = session.background_known(cam)
+    return BackgroundModel.from_images(torch.from_numpy(bg).float(), k_sigma=evidence.k_sigma, margin=evidence.margin,
+                                       shadow=evidence.shadow, known=None if known is None else torch.from_numpy(known))
 
 
 def _below_half_local_max(d: torch.Tensor, r: np.ndarray, c: np.ndarray) -> np.ndarray:

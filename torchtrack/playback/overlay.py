@@ -23,7 +23,8 @@ class CameraOverlay:
     Attributes:
         camera: the camera's name.
         frame: the frame number.
-        image: ``(H, W)`` float32 in [0, 1] (the frame, or the mask of a session with masks), or
+        image: ``(H, W)`` float32 in [0, 1] (the frame, ``(3, H, W)`` RGB for a run in colour, or the mask of a
+            session with masks), or
             ``None`` when the frame is unusable.
         note: why there is no evidence (missing frame, empty silhouette...), or ``""``.
         status: the tracker's status of the frame (``run.json``), or ``""``.
@@ -76,7 +77,9 @@ class OverlayRenderer:
         idx = [s.camera_index(c) for c in self.camera_names]
         cams = s.cameras.subset(idx).to(dtype=self.dtype)
         root = torch.as_tensor(s.root_pose(), dtype=self.dtype)
-        backgrounds = [[None if s.has_masks else torch.from_numpy(s.background(c)) for c in self.camera_names]]
+        self.colour = cfg.evidence.colour  # the run's own inputs: its evidence is re-derived as it was
+        backgrounds = [[None if s.has_masks else torch.from_numpy(s.background(c, colour=self.colour))
+                        for c in self.camera_names]]
         known = [[None if s.has_masks else s.background_known(c) for c in self.camera_names]]
         self.tracker = Tracker(self.model, cams, cfg, s.fps, root, backgrounds, known=known)
         self._check_selection()
@@ -122,7 +125,7 @@ class OverlayRenderer:
         try:
             if s.has_masks:
                 return torch.from_numpy(s.mask(cam, k).astype(np.float32))
-            return torch.from_numpy(s.frame(cam, k))
+            return torch.from_numpy(s.frame(cam, k, colour=self.colour))
         except FrameError as exc:
             return f"unusable frame ({exc})"
 
@@ -228,8 +231,8 @@ def draw_overlay(ov: CameraOverlay, part_names: Sequence[str], size: tuple[int, 
 
     W, H = size
     if ov.image is not None:
-        grey = np.rint(np.clip(ov.image, 0.0, 1.0) * (255.0 * _DIM)).astype(np.uint8)
-        rgb = np.repeat(grey[..., None], 3, axis=2)
+        dim = np.rint(np.clip(ov.image, 0.0, 1.0) * (255.0 * _DIM)).astype(np.uint8)
+        rgb = np.ascontiguousarray(np.moveaxis(dim, 0, -1)) if dim.ndim == 3 else np.repeat(dim[..., None], 3, axis=2)
     else:
         rgb = np.zeros((H, W, 3), dtype=np.uint8)
     im = Image.fromarray(rgb)
