@@ -20,6 +20,7 @@ QUIET = TrackerConfig().replace(output={"progress": False, "tensorboard": False}
 def rig(tmp_path_factory):
     """A tracker of two rows on one small groove session, its frame source and the true joints."""
     from torchtrack.io import open_session
+    from torchtrack.lookahead import FrameLoader
     from torchtrack.pipeline import _frame_source
     from torchtrack.tracker import Tracker
 
@@ -32,7 +33,7 @@ def rig(tmp_path_factory):
     tr = Tracker(model, cams, QUIET, sess.fps, root, [[torch.from_numpy(sess.background(c)) for c in cams.names]],
                  sources=[0, 0])
     q = torch.as_tensor(read_joints_csv(path / "ground_truth" / "joints.csv").q[:3], dtype=torch.float32)
-    yield tr, _frame_source([sess], cams), q
+    yield tr, _frame_source(FrameLoader([path], cams.names, sessions=[sess])), q
     tr.close()
 
 

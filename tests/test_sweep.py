@@ -264,13 +264,14 @@ def test_frames_and_evidence_once_per_session(sessions, tmp_path, monkeypatch):
     monkeypatch.setattr(torchtrack.evidence, "extract_evidence",
                         lambda *a, **kw: extractions.append(1) or real_extract(*a, **kw))
     a, _ = sessions
-    cfgs = [PLAIN, PLAIN.replace(filter={"acc_std": 20.0}), PLAIN.replace(matching={"eps_scale": 0.6})]
+    plain = PLAIN.replace(evidence={"prefetch": "thread"})  # a worker process would extract out of sight
+    cfgs = [plain, plain.replace(filter={"acc_std": 20.0}), plain.replace(matching={"eps_scale": 0.6})]
     track_sessions([a] * 3, [tmp_path / f"r{i}" for i in range(3)], cfgs)
     assert len(reads) == 5 * 3 and len(set(reads)) == 15  # 5 frames x 3 cameras
     assert len(extractions) == 5 * 3
     reads.clear()
     extractions.clear()
-    cfgs[2] = PLAIN.replace(evidence={"unsupported_weight": 0.9})
+    cfgs[2] = plain.replace(evidence={"unsupported_weight": 0.9})
     track_sessions([a] * 3, [tmp_path / f"s{i}" for i in range(3)], cfgs)
     assert len(reads) == 15 and len(extractions) == 2 * 15
     reads.clear()

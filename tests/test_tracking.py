@@ -192,6 +192,7 @@ def test_measurement_rows_are_grouped_by_camera_and_part(small):
     """Every row of the measurement carries the group of its (outline or internal, camera, part), whose
     rows share the outline offset of ``common_offset_std_px``."""
     from torchtrack.io import open_session
+    from torchtrack.lookahead import FrameLoader
     from torchtrack.pipeline import _frame_source
     from torchtrack.tracker import Tracker
 
@@ -201,7 +202,7 @@ def test_measurement_rows_are_grouped_by_camera_and_part(small):
     root = torch.as_tensor(sess.root_pose(), dtype=torch.float32)
     tr = Tracker(model, cams, QUIET, sess.fps, root, [[torch.from_numpy(sess.background(c)) for c in cams.names]])
     q = torch.as_tensor(read_joints_csv(small[0] / "ground_truth" / "joints.csv").q[1:2], dtype=torch.float32)
-    images = _frame_source([sess], cams)(1)
+    images = _frame_source(FrameLoader([small[0]], cams.names, sessions=[sess]))(1)
     app = tr.synthesize_appearance(q)
     mask, _, _ = tr.select_cameras(app, q)
     evidence = tr.observe(images, app)

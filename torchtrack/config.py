@@ -193,6 +193,14 @@ class EvidenceSettings:
             into the hole).
         workers: threads extracting the cameras' evidence in parallel (1: in the tracking thread).
             The results do not depend on it; match it to the free cores.
+        lookahead_px: a frame's evidence is extracted in the last frame's regions of interest grown by
+            this many pixels when they hold this frame's own, else in its own. The next frame's evidence
+            can then be extracted while this frame is tracked (with ``workers`` above 1), off the
+            tracking thread. 0 extracts every frame in its own regions.
+        prefetch: where the next frame's evidence is extracted ahead: ``"process"``, a worker process
+            that decodes it too (Linux; elsewhere as ``"thread"``), ``"thread"``, the evidence threads,
+            which contend with the tracking thread for Python's interpreter lock, or ``"off"``. The
+            results do not depend on it.
         colour: subtract the background in colour where frames and plate have it (the largest
             difference over R, G and B), so that a subject differing from the background in hue but
             not in brightness is found; off, every image is taken as its luminance. Turn it on for
@@ -233,6 +241,8 @@ class EvidenceSettings:
     min_contour_points: int = field(default=16, metadata=_range(0, 10**7))
     include_holes: bool = True
     workers: int = field(default=2, metadata=_range(1, 64))
+    lookahead_px: int = field(default=24, metadata=_range(0, 10000))
+    prefetch: str = field(default="process", metadata=_range(choices=("process", "thread", "off")))
     colour: bool = False
     shadow_suppression: bool = True
     shadow_min_brightness: float = field(default=0.5, metadata=_range(0.0, 1.0, lo_open=True))
@@ -624,8 +634,9 @@ def config_to_dict(cfg: TrackerConfig) -> dict[str, dict[str, Any]]:
 def result_settings(config: dict[str, Any]) -> dict[str, Any]:
     """A config as nested dicts (:func:`config_to_dict`, or as ``run.json`` records it) without the
     settings that cannot change a run's results: the ``[output]`` table (progress bar, TensorBoard
-    logs) and ``[evidence] workers`` (threads). Two runs with equal result settings are
-    interchangeable, which is what resuming a batch or a sweep checks.
+    logs), ``[evidence] workers`` (threads) and ``[evidence] prefetch`` (where the look-ahead runs).
+    Two runs with equal result settings are interchangeable, which is what resuming a batch or a
+    sweep checks.
 
     A config recorded by an earlier version reads as it would load: its :data:`MOVED_KEYS` in their
     new tables, and a key it lacks (a setting added since, whose default is what ran before) at its
@@ -642,7 +653,7 @@ def result_settings(config: dict[str, Any]) -> dict[str, Any]:
         if isinstance(table, dict):
             table = {**defaults.get(group, {}), **table}
         if group == "evidence" and isinstance(table, dict):
-            table = {k: v for k, v in table.items() if k != "workers"}
+            table = {k: v for k, v in table.items() if k not in ("workers", "prefetch")}
         out[group] = table
     for group, table in defaults.items():
         if group not in out and group != "output":

@@ -158,20 +158,147 @@ class ImageEvidence:
         workers: threads extracting the cameras' evidence in parallel (1: in the calling thread); the
             results do not depend on it.
         dtype, device: those of the observations handed to the matching.
+        prefetch: where :meth:`prefetch` extracts the next frame: ``"process"`` (a worker process,
+            :mod:`torchtrack.lookahead`, with ``loader``; else as ``"thread"``), ``"thread"`` (the
+            evidence threads) or ``"off"``. The results do not depend on it.
+        loader: the :class:`~torchtrack.lookahead.FrameLoader` of the image sources, for ``"process"``.
     """
 
     def __init__(self, camera_names, backgrounds, K, undistort, groups, has_images, *, min_area_px: int,
-                 workers: int, dtype, device) -> None:
+                 workers: int, dtype, device, prefetch: str = "thread", loader=None) -> None:
         self.camera_names, self.backgrounds, self.K, self.undistort = list(camera_names), backgrounds, K, undistort
         self.groups, self.has_images, self.min_area_px = groups, has_images, min_area_px
         self.workers, self.dtype, self.device = workers, dtype, device
-        self._threads: dict = {}  # "pool": the evidence threads, started on first use, shared by regroup()
+        self.prefetch_mode, self.loader = prefetch, loader
+        # shared by regroup(): "pool", the evidence threads, started on first use; "ahead", the next
+        # frame's extractions started by prefetch(): (its images' future, {job key: future})
+        self._threads: dict = {}
 
     def close(self) -> None:
-        """Stop the evidence threads (a later call starts them again)."""
+        """Stop the evidence threads and process (a later call starts them again)."""
+        self._drop_ahead()
         pool = self._threads.pop("pool", None)
         if pool is not None:
             pool.shutdown(wait=True)
+        process = self._threads.pop("process", None)
+        if process is not None:
+            process.close()
+
+    def _process(self):
+        """The :class:`~torchtrack.lookahead.EvidenceProcess`, started on first use; None where
+        ``prefetch`` is not ``"process"``, without a loader, or where no process can be forked."""
+        from torchtrack.lookahead import EvidenceProcess, process_available
+
+        if self.prefetch_mode != "process" or self.loader is None or not process_available():
+            return None
+        if "process" not in self._threads:
+            self._threads["process"] = EvidenceProcess(self.loader, self.backgrounds, self.K, self.undistort)
+        return self._threads["process"]
+
+    def _pool(self):
+        if "pool" not in self._threads:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._threads["pool"] = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="evidence")
+        return self._threads["pool"]
+
+    def _drop_ahead(self) -> None:
+        ahead = self._threads.pop("ahead", None)
+        if ahead is not None:
+            for fut in ahead[1].values():
+                fut.cancel()
+
+    def _jobs(self, images, roi, previous_roi, notes=None):
+        """The extractions of a frame: ``(camera, members seeing it, key, (image, background, K, box,
+        settings, undistort))`` per camera and image source, ``images`` a frame's images or None (only
+        the keys, for :meth:`prefetch`).
+
+        The box is the union of the members' regions of interest ``roi`` (B, C, 4) or, when the
+        union of their ``previous_roi`` grown by ``[evidence] lookahead_px`` holds it (both clipped
+        to the image), that grown box: the box the last frame's :meth:`prefetch` extracted in.
+        """
+        from torchtrack.evidence.silhouette import clip_roi
+
+        jobs = []
+        for c in range(len(self.camera_names)):
+            name = self.camera_names[c]
+            for s, ev_config, members in self.groups:
+                img = None if images is None else images[s][c]
+                if isinstance(img, str):
+                    if notes is not None:
+                        for b in members:
+                            notes[b].append(f"{name}: {img}")
+                    continue
+                seen = []
+                for b in members:
+                    x0, y0, x1, y1 = (int(v) for v in roi[b, c])
+                    if x1 - x0 < 4 or y1 - y0 < 4:
+                        if notes is not None:
+                            notes[b].append(f"{name}: the model is out of view")
+                    else:
+                        seen.append(b)
+                if not seen:
+                    continue
+                box = _union(roi[seen, c])
+                if previous_roi is not None and ev_config.lookahead_px > 0 and img is not None:
+                    grown = _grow(_union(previous_roi[seen, c]), ev_config.lookahead_px)
+                    h, w = img.shape[-2:]
+                    if _holds(clip_roi(grown, w, h), clip_roi(box, w, h)):
+                        box = grown
+                key = (c, s, box, ev_config)
+                jobs.append((c, seen, key, (img, self.backgrounds[s][c], self.K[c], box, ev_config,
+                                            self.undistort[c])))
+        return jobs
+
+    def prefetch(self, k: int, images_ahead, roi: torch.Tensor) -> None:
+        """Start extracting frame ``k``'s evidence, the next frame's, while this frame is tracked.
+
+        ``images_ahead`` is frame ``k``'s images as a future (the frame source's look-ahead), and
+        ``roi`` (B, C, 4) this frame's regions of interest: each camera is extracted in the box that
+        the next call, handed ``roi`` as its ``previous_roi``, takes when its own regions lie inside
+        (:meth:`_jobs`), in a worker process or the evidence threads (``prefetch``). That call takes
+        these results in place of its own extraction; a job it does not take is cancelled. Nothing
+        starts without a look-ahead.
+        """
+        self._drop_ahead()
+        if self.prefetch_mode == "off" or images_ahead is None:
+            return
+        jobs = []
+        for c, _, key, args in self._jobs(None, roi.cpu().numpy(), None):
+            config = args[4]
+            if config.lookahead_px > 0:
+                grown = _grow(args[3], config.lookahead_px)
+                jobs.append(((c, key[1], grown, config), key[1], c, grown, config))
+        if not jobs:
+            return
+        process = self._process()
+        if process is not None:  # the whole-frame silhouettes of the searches too, from the same decode
+            sources = sorted({s for s, _, _ in self.groups if self.has_images[s]})
+            started = process.submit(k, jobs, [(("silhouettes", s), s, self.min_area_px) for s in sources])
+        else:
+            pool = self._pool()
+
+            def run(s, c, box, config):
+                from torchtrack.evidence import extract_evidence
+
+                img = images_ahead.result()[s][c]
+                if isinstance(img, str):
+                    return None
+                return extract_evidence(img, self.backgrounds[s][c], self.K[c], box, config,
+                                        undistort=self.undistort[c])
+
+            started = {key: pool.submit(run, s, c, box, config) for key, s, c, box, config in jobs}
+        self._threads["ahead"] = (images_ahead, started)
+
+    def _ahead_for(self, images) -> dict:
+        """The extractions :meth:`prefetch` started for ``images`` (none for other images)."""
+        ahead = self._threads.get("ahead")
+        if ahead is None:
+            return {}
+        fut, started = ahead
+        if not fut.done() or fut.cancelled() or fut.exception() is not None or fut.result() is not images:
+            return {}
+        return started
 
     def regroup(self, groups) -> ImageEvidence:
         """The same evidence under other ``groups`` (``(source, settings, members)``), sharing the
@@ -180,13 +307,14 @@ class ImageEvidence:
         other.groups = groups
         return other
 
-    def __call__(self, images, appearance: Appearance) -> FrameEvidence:
+    def __call__(self, images, appearance: Appearance, previous_roi: torch.Tensor | None = None) -> FrameEvidence:
         """Image evidence in every camera: silhouettes, occluding contours, Fit2DDeformableModel, k_z.
 
         ``images[s][c]`` holds one row per image source. The evidence of a source and camera is
         extracted once for all the batch elements that share it (same source, same evidence
-        settings), in the union of their regions of interest (``appearance.roi``); an element whose
-        model is out of view gets none.
+        settings), in the union of their regions of interest (``appearance.roi``), or in the last
+        frame's (``previous_roi`` (B, C, 4)) grown by ``[evidence] lookahead_px`` where those hold
+        them; an element whose model is out of view gets none.
         """
         from torchtrack.evidence import extract_evidence
 
@@ -194,43 +322,33 @@ class ImageEvidence:
         rows: list[list[dict | None]] = [[None] * C for _ in range(B)]
         notes: list[list[str]] = [[] for _ in range(B)]
         silhouettes: dict[tuple[int, int], torch.Tensor] = {}
-        roi = appearance.roi.cpu().numpy()
-        jobs = []
-        for c in range(C):
-            name = self.camera_names[c]
-            for s, ev_config, members in self.groups:
-                img = images[s][c]
-                if isinstance(img, str):
-                    for b in members:
-                        notes[b].append(f"{name}: {img}")
-                    continue
-                seen = []
-                for b in members:
-                    x0, y0, x1, y1 = (int(v) for v in roi[b, c])
-                    if x1 - x0 < 4 or y1 - y0 < 4:
-                        notes[b].append(f"{name}: the model is out of view")
-                    else:
-                        seen.append(b)
-                if not seen:
-                    continue
-                box = roi[seen, c]
-                union = (int(box[:, 0].min()), int(box[:, 1].min()), int(box[:, 2].max()), int(box[:, 3].max()))
-                jobs.append((c, seen, (img, self.backgrounds[s][c], self.K[c], union, ev_config, self.undistort[c])))
+        previous = None if previous_roi is None else previous_roi.cpu().numpy()
+        jobs = self._jobs(images, appearance.roi.cpu().numpy(), previous, notes)
+        ahead = self._ahead_for(images)
+        if ahead:
+            self._drop_ahead_except({job[2] for job in jobs} | {k for k in ahead if k[0] == "silhouettes"})
+            self._threads["silhouettes"] = (images, {k[1]: v for k, v in ahead.items() if k[0] == "silhouettes"})
+        else:
+            self._drop_ahead()
 
         def extract(args):
             img, background, K, box, config, undistort = args
             return extract_evidence(img, background, K, box, config, undistort=undistort)
 
         # the cameras' images are independent: extract them in parallel threads (torch and numpy release
-        # the GIL), each result in its own slot, so the outcome does not depend on the thread count
-        if self.workers > 1 and len(jobs) > 1:
-            if "pool" not in self._threads:
-                from concurrent.futures import ThreadPoolExecutor
-
-                self._threads["pool"] = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="evidence")
-            found = list(self._threads["pool"].map(extract, [job[2] for job in jobs]))
+        # the GIL), each result in its own slot, so the outcome does not depend on the thread count; an
+        # extraction prefetch() started in the same box is taken as it is
+        todo = [job for job in jobs if job[2] not in ahead]
+        if self.workers > 1 and len(todo) > 1:
+            computed = dict(zip((job[2] for job in todo), self._pool().map(extract, [job[3] for job in todo])))
         else:
-            found = [extract(job[2]) for job in jobs]
+            computed = {job[2]: extract(job[3]) for job in todo}
+        found = [computed[job[2]] if job[2] in computed else _taken(ahead[job[2]]) for job in jobs]
+        self._threads.pop("ahead", None)
+        missing = [i for i, e in enumerate(found) if e is None]  # the look-ahead failed: extract them here
+        for i, e in zip(missing, [extract(jobs[i][3]) for i in missing]):
+            found[i] = e
+        jobs = [(c, seen, args) for c, seen, _, args in jobs]
         for (c, seen, _), e in zip(jobs, found):
             if e.empty:
                 for b in seen:
@@ -243,12 +361,25 @@ class ImageEvidence:
         obs = ContourObservations.stack(rows, dtype=self.dtype, device=self.device)
         return FrameEvidence(images, obs, silhouettes, notes)
 
+    def _drop_ahead_except(self, keys) -> None:
+        """Cancel the prefetched extractions whose keys are not among ``keys`` (not needed any more)."""
+        ahead = self._threads.get("ahead")
+        if ahead is not None:
+            for key, fut in ahead[1].items():
+                if key not in keys:
+                    fut.cancel()
+
     def frame_silhouettes(self, images, source: int) -> list[torch.Tensor | None]:
         """The observed silhouettes (H, W) bool of image source ``source`` over the whole frame, per
         camera (None without a usable image): the pose search looks everywhere, not only around the
         prediction."""
         from torchtrack.evidence.silhouette import subtract_background
 
+        ahead = self._threads.get("silhouettes")
+        if ahead is not None and ahead[0] is images and source in ahead[1]:
+            found = _taken(ahead[1][source])  # extracted ahead with the frame's evidence
+            if found is not None:
+                return found
         out: list[torch.Tensor | None] = []
         for c in range(len(self.camera_names)):
             img = images[source][c]
@@ -261,6 +392,29 @@ class ImageEvidence:
                 out.append(subtract_background(img, self.backgrounds[source][c], None,
                                                min_area_px=self.min_area_px)[1])
         return out
+
+
+def _taken(started):
+    """A prefetched extraction's result, or None where it failed (extracted again by the caller,
+    which raises the error if it belongs to the input)."""
+    try:
+        return started.result()
+    except Exception:
+        return None
+
+
+def _union(boxes) -> tuple[int, int, int, int]:
+    """The box (x0, y0, x1, y1) holding every row of ``boxes`` (n, 4)."""
+    return (int(boxes[:, 0].min()), int(boxes[:, 1].min()), int(boxes[:, 2].max()), int(boxes[:, 3].max()))
+
+
+def _grow(box: tuple[int, int, int, int], pad: int) -> tuple[int, int, int, int]:
+    x0, y0, x1, y1 = box
+    return (x0 - pad, y0 - pad, x1 + pad, y1 + pad)
+
+
+def _holds(outer: tuple[int, int, int, int], inner: tuple[int, int, int, int]) -> bool:
+    return outer[0] <= inner[0] and outer[1] <= inner[1] and outer[2] >= inner[2] and outer[3] >= inner[3]
 
 
 def inner_contours(

@@ -76,31 +76,11 @@ def _check_compatible(sessions, same_model: bool = True) -> None:
             raise TorchtrackError(s.root, f"model root pose differs from {first.root}'s")
 
 
-def _frame_source(sessions, cameras, colour: bool = False):
-    """``source(k) -> images[s][c]`` (or a reason string), one row per session; frame k+1 is decoded in
-    the background while frame k is being tracked (decoding releases the GIL). ``colour``: colour
-    frames as (3, H, W) RGB."""
+def _frame_source(load):
+    """``source(k) -> images[s][c]`` (or a reason string), one row per session, from ``load`` (a
+    :class:`~torchtrack.lookahead.FrameLoader`); frame k+1 is decoded in the background while frame
+    k is being tracked (decoding releases the GIL), and ``source.ahead(k + 1)`` is its future."""
     from concurrent.futures import ThreadPoolExecutor
-
-    from torchtrack.io import FrameError
-
-    def load(k: int):
-        out = []
-        for s in sessions:
-            row = []
-            for c in cameras.names:
-                if k >= s.n_frames:
-                    row.append("past the end of the session")
-                    continue
-                try:
-                    if s.has_masks:  # a precomputed silhouette replaces background subtraction
-                        row.append(torch.from_numpy(s.mask(c, k).astype(np.float32)))
-                    else:
-                        row.append(torch.from_numpy(s.frame(c, k, colour=colour)))
-                except FrameError as exc:
-                    row.append(f"unusable frame ({exc})")
-            out.append(row)
-        return out
 
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frames")
     pending: dict[int, object] = {}
@@ -117,6 +97,7 @@ def _frame_source(sessions, cameras, colour: bool = False):
         last[k] = images
         return images
 
+    source.ahead = pending.get  # type: ignore[attr-defined]  # frame k+1 is decoding once frame k is asked for
     source.close = lambda: pool.shutdown(wait=True, cancel_futures=True)  # type: ignore[attr-defined]
     return source
 
@@ -232,6 +213,7 @@ def track_sessions(
     from torchtrack.io.outputs import ResultFolders
     from torchtrack.io.preflight import check_trackable
     from torchtrack.io.results import atomic_write_text
+    from torchtrack.lookahead import FrameLoader
     from torchtrack.tblog import RunLogger
     from torchtrack.tracker import Tracker, initial_state, shared_config
 
@@ -301,11 +283,12 @@ def track_sessions(
     group = torch.arange(len(sessions)).repeat_interleave(K)
     row_sources = [sources[int(g)] for g in group]
     row_configs = [configs[int(g)] for g in group]
+    loader = FrameLoader(list(unique), cameras.names, colour, allow_outside_meshes=allow, sessions=opened)
     tracker = Tracker(
         model, cameras, row_configs, first.fps, root, backgrounds, sources=row_sources,
-        share_evidence=share_evidence, known=known,
+        share_evidence=share_evidence, known=known, frame_loader=loader,
     )
-    source = _frame_source(opened, cameras, colour)
+    source = _frame_source(loader)
     try:
         starts = start_poses(tracker, opened, tracker.search_settings, source, start, end)
     except BaseException:

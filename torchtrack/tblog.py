@@ -15,11 +15,70 @@ Tags, per part ``p`` and camera ``c``:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-__all__ = ["RunLogger"]
+__all__ = ["ForceStats", "RunLogger", "force_stats"]
+
+HISTOGRAM_BINS = 30
+"""Buckets of the force histograms: equal widths from 0 to the frame's largest force."""
+
+
+@dataclass(frozen=True)
+class ForceStats:
+    """Per camera and part (C, P) statistics of the force magnitudes |f_im| (px) of one batch row's matches.
+
+    ``histogram`` (C, P, HISTOGRAM_BINS) counts them in buckets whose right edges are
+    ``bucket_limits``, shared by every part and camera of the frame.
+    """
+
+    count: torch.Tensor
+    mean: torch.Tensor
+    mean_3d: torch.Tensor
+    min: torch.Tensor
+    max: torch.Tensor
+    sum: torch.Tensor
+    sum_squares: torch.Tensor
+    histogram: torch.Tensor
+    bucket_limits: torch.Tensor
+    any_valid: list[bool]
+
+
+def force_stats(matches, b: int, node_part: torch.Tensor, n_parts: int) -> ForceStats:
+    """:class:`ForceStats` of row ``b`` of ``matches``, every part and camera in one pass.
+
+    A frame logs several hundred values; one scatter over all of them and one transfer to
+    Python replace a mask, a reduction and a histogram per part and camera.
+    """
+    valid = matches.valid[b].detach().cpu()  # (C, S)
+    C = valid.shape[0]
+    P = n_parts
+    part_of = node_part.cpu()[matches.node[b].detach().cpu()]
+    mag = matches.f_im[b].detach().cpu().to(torch.float64).norm(dim=-1)
+    mag3 = matches.f_3d[b].detach().cpu().to(torch.float64).norm(dim=-1)
+    group = (torch.arange(C).view(C, 1) * P + part_of)[valid]
+    m, m3 = mag[valid], mag3[valid]
+    G = C * P
+    count = torch.bincount(group, minlength=G)
+    total = torch.zeros(G, dtype=torch.float64).index_add_(0, group, m)
+    squares = torch.zeros(G, dtype=torch.float64).index_add_(0, group, m * m)
+    total3 = torch.zeros(G, dtype=torch.float64).index_add_(0, group, m3)
+    lo = torch.full((G,), float("inf"), dtype=torch.float64).scatter_reduce_(0, group, m, "amin")
+    hi = torch.full((G,), float("-inf"), dtype=torch.float64).scatter_reduce_(0, group, m, "amax")
+    top = float(m.max()) if m.numel() else 1.0
+    top = top if top > 0 else 1.0
+    bucket = (m / top * HISTOGRAM_BINS).floor().clamp_(0, HISTOGRAM_BINS - 1).long()
+    histogram = torch.bincount(group * HISTOGRAM_BINS + bucket, minlength=G * HISTOGRAM_BINS)
+    n = count.clamp_min(1).to(torch.float64)
+    return ForceStats(
+        count=count.view(C, P), mean=(total / n).view(C, P), mean_3d=(total3 / n).view(C, P), min=lo.view(C, P),
+        max=hi.view(C, P), sum=total.view(C, P), sum_squares=squares.view(C, P),
+        histogram=histogram.view(C, P, HISTOGRAM_BINS),
+        bucket_limits=torch.linspace(0.0, top, HISTOGRAM_BINS + 1, dtype=torch.float64)[1:],
+        any_valid=valid.any(1).tolist(),
+    )
 
 
 class RunLogger:
@@ -61,35 +120,36 @@ class RunLogger:
                 if report.mean_nis is not None:
                     w.add_scalar("filter/mean_nis", float(report.mean_nis[b]), k)
             w.add_scalar("filter/cov_trace_q", float((report.q_std[b] ** 2).sum()), k)
+            sel, vis_b = mask[b].to(torch.float64).tolist(), vis[b].to(torch.float64).tolist()
+            obs_b = None if obs is None else obs[b].to(torch.float64).tolist()
             for c, cam in enumerate(self.cams):
                 for p, part in enumerate(self.parts):
-                    w.add_scalar(f"selection/{part}/{cam}", float(mask[b, c, p]), k)
-                    w.add_scalar(f"visibility/{part}/{cam}", float(vis[b, c, p]), k)
-                    if obs is not None:
-                        w.add_scalar(f"observability/{part}/{cam}", float(obs[b, c, p]), k)
-                inner = report.inner_matches
-                for tags, matches in ((("force", "force3d"), m), (("inner_force", "inner_force3d"), inner)):
-                    if matches is not None:
-                        self._log_forces(w, k, tags, cam, matches, b, c, report.node_part)
+                    w.add_scalar(f"selection/{part}/{cam}", sel[c][p], k)
+                    w.add_scalar(f"visibility/{part}/{cam}", vis_b[c][p], k)
+                    if obs_b is not None:
+                        w.add_scalar(f"observability/{part}/{cam}", obs_b[c][p], k)
+            for tags, matches in ((("force", "force3d"), m), (("inner_force", "inner_force3d"), report.inner_matches)):
+                if matches is not None:
+                    self._log_forces(w, k, tags, force_stats(matches, b, report.node_part, len(self.parts)))
 
-    def _log_forces(self, w, k: int, tags: tuple[str, str], cam: str, matches, b: int, c: int, node_part) -> None:
-        """Count, mean and histogram of |f_im|, and mean |f_3D|, per part, of one camera's matches."""
+    def _log_forces(self, w, k: int, tags: tuple[str, str], stats: ForceStats) -> None:
+        """Count, mean and histogram of |f_im|, and mean |f_3D|, per part and camera."""
         prefix, prefix3d = tags
-        valid = matches.valid[b, c]
-        if not bool(valid.any()):
-            return
-        part_of = node_part[matches.node[b, c]]
-        mag = matches.f_im[b, c].norm(dim=-1)
-        mag3 = matches.f_3d[b, c].norm(dim=-1)
-        for p, part in enumerate(self.parts):
-            sel = valid & (part_of == p)
-            n = int(sel.sum())
-            w.add_scalar(f"{prefix}/{part}/{cam}/count", n, k)
-            if n == 0:
+        count, mean, mean3 = stats.count.tolist(), stats.mean.tolist(), stats.mean_3d.tolist()
+        lo, hi, total, squares = (t.tolist() for t in (stats.min, stats.max, stats.sum, stats.sum_squares))
+        hist, limits = stats.histogram.tolist(), stats.bucket_limits.tolist()
+        for c, cam in enumerate(self.cams):
+            if not stats.any_valid[c]:
                 continue
-            w.add_scalar(f"{prefix}/{part}/{cam}/mean_px", float(mag[sel].mean()), k)
-            w.add_scalar(f"{prefix3d}/{part}/{cam}/mean", float(mag3[sel].mean()), k)
-            w.add_histogram(f"{prefix}/{part}/{cam}/magnitude_px", mag[sel].detach().cpu().to(torch.float64), k)
+            for p, part in enumerate(self.parts):
+                n = count[c][p]
+                w.add_scalar(f"{prefix}/{part}/{cam}/count", n, k)
+                if n == 0:
+                    continue
+                w.add_scalar(f"{prefix}/{part}/{cam}/mean_px", mean[c][p], k)
+                w.add_scalar(f"{prefix3d}/{part}/{cam}/mean", mean3[c][p], k)
+                w.add_histogram_raw(f"{prefix}/{part}/{cam}/magnitude_px", lo[c][p], hi[c][p], n, total[c][p],
+                                    squares[c][p], limits, hist[c][p], k)
 
     def close(self) -> None:
         for w in self.writers:

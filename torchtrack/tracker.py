@@ -60,7 +60,8 @@ __all__ = [
 
 #: ``frame_source(k) -> images[s][c]``, one row per image source (per batch element unless the tracker
 #: was given ``sources``): a float tensor (H, W) in [0, 1], or a string saying why there is no image
-#: (a missing or corrupt frame).
+#: (a missing or corrupt frame). A source may also have ``ahead(k)``: a future of frame k's images
+#: (or None), whose evidence is then extracted while the frame before it is tracked.
 FrameSource = Callable[[int], Sequence[Sequence[torch.Tensor | str]]]
 
 #: The settings that may differ between the batch elements of one :class:`Tracker`, per config group.
@@ -163,10 +164,13 @@ class TrackState:
             observability index (None before the first frame).
         selected: (B, C, P) the cameras each part selected at the last frame: the hysteresis of the
             ``"active"`` selection (None before the first frame).
+        roi: (B, C, 4) the regions of interest of the last frame's prediction: this frame's evidence
+            is extracted in them, grown, when they hold its own (``[evidence] lookahead_px``).
     """
 
     appearance: Appearance | None = None
     selected: torch.Tensor | None = None
+    roi: torch.Tensor | None = None
 
     def take_rows(self, rows: torch.Tensor) -> TrackState:
         """Row b gets the memory of row ``rows[b]`` ((B',) long): a renewed hypothesis continues its parent."""
@@ -287,6 +291,9 @@ class Tracker:
             its own region, as if tracked alone (exact, slower).
         known: ``known[s][c]``, the pixels (H, W) bool of each background that are known (an estimated
             plate, :mod:`torchtrack.evidence.plate`), or None where all are; default: all.
+        frame_loader: the :class:`~torchtrack.lookahead.FrameLoader` of the image sources, with which a
+            worker process decodes and extracts the next frame (``[evidence] prefetch = "process"``);
+            without it the next frame is extracted in the evidence threads.
 
     Example:
         Two settings of one session, its frames decoded once per frame::
@@ -307,6 +314,7 @@ class Tracker:
         sources: Sequence[int] | None = None,
         share_evidence: bool = True,
         known=None,
+        frame_loader=None,
     ):
         from torchtrack.evidence import BackgroundModel
 
@@ -387,7 +395,8 @@ class Tracker:
         shared = [(s, e, bs) for (s, e, _), bs in groups.items()]
         self.images = ImageEvidence(
             self.cameras.names, background_models, K, tuple(undistort), shared, has_images,
-            min_area_px=ev.min_area_px, workers=ev.workers, dtype=dtype, device=device,
+            min_area_px=ev.min_area_px, workers=ev.workers, dtype=dtype, device=device, prefetch=ev.prefetch,
+            loader=frame_loader,
         )
         self.setup = MeasureSetup(
             model, self.cameras, self._synthesize, self.config.matching, meas_var,
@@ -463,10 +472,11 @@ class Tracker:
         track = track or TrackState()
         return self.selector(appearance, q, track.appearance, track.selected)
 
-    def observe(self, images, appearance: Appearance) -> FrameEvidence:
+    def observe(self, images, appearance: Appearance, previous_roi: torch.Tensor | None = None) -> FrameEvidence:
         """Image evidence in every camera (:class:`~torchtrack.measure.ImageEvidence`): silhouettes,
-        occluding contours, Fit2DDeformableModel, k_z, in the regions of interest of ``appearance``."""
-        return self.images(images, appearance)
+        occluding contours, Fit2DDeformableModel, k_z, in the regions of interest of ``appearance``,
+        or in the last frame's (``previous_roi``) grown by ``[evidence] lookahead_px`` where they hold them."""
+        return self.images(images, appearance, previous_roi)
 
     def match_and_measure(
         self, evidence: FrameEvidence, camera_mask: torch.Tensor, predicted: Appearance, q_pred: torch.Tensor
@@ -546,7 +556,10 @@ class Tracker:
                 selection = t.select_cameras(appearance, predicted.q, own[1])
             with clock("evidence"):
                 images = frames(k)
-                evidence = t.observe(images, appearance)
+                evidence = t.observe(images, appearance, own[1].roi)
+                ahead = getattr(frames, "ahead", None)  # the next frame's images, as a future
+                if ahead is not None and k + 1 < end:  # its evidence, extracted while this frame is tracked
+                    t.images.prefetch(k + 1, ahead(k + 1), appearance.roi)
             with clock("match_update"):
                 measure = t.match_and_measure(evidence, selection[0], appearance, predicted.q)
                 step = t.accept(predicted, evidence, measure, appearance)
@@ -554,10 +567,12 @@ class Tracker:
                 with clock("settle"):
                     step = t.settle(step, own[3], own[2], selection[0], images)
                 settle = None
+            roi = appearance.roi
             if rows is not None:
-                step, selection = take_rows(step, copies), take_rows(tuple(selection), copies)
+                step, selection, roi = take_rows((step, tuple(selection), roi), copies)
             camera_mask, visibility, observability = selection
-            state, track, views = step.state, TrackState(step.appearance, camera_mask), FrameViews(self, images)
+            state, views = step.state, FrameViews(self, images)
+            track = TrackState(step.appearance, camera_mask, roi)
             events: list[list[dict]] = [[] for _ in step.status]
             if self.config.search.reacquire and step.update is not None:
                 with clock("reacquire"):

@@ -1,0 +1,213 @@
+"""The next frame's evidence, decoded and extracted in another process while this frame is tracked.
+
+Image evidence (background subtraction, edges, contour tracing, the smooth contour model) depends
+only on a frame's images and the box it is extracted in, not on the state being estimated. With
+``[evidence] lookahead_px`` the box of frame k+1 is known once frame k's prediction is
+(:meth:`~torchtrack.measure.ImageEvidence.prefetch`), so frame k+1 can be extracted while frame k
+is matched and updated. Threads cannot do that on a CPU: the tracking loop and the extraction are
+both full of small operations that hold the interpreter lock, and each halves the other's speed.
+A worker process has its own interpreter:
+
+* :class:`FrameLoader` decodes frame k of every session; it reopens the sessions in whichever
+  process calls it, so that no file or decoder is shared across a fork.
+* :class:`EvidenceProcess` is one forked worker with the tracker's background models, intrinsics
+  and undistortion, which decodes the frame itself and returns each camera's evidence with the
+  silhouette cropped to its box (a few hundred kB per frame through the pipe).
+
+The worker runs the same code on the same inputs in one torch thread, as the tracking thread
+does with ``--threads 1``; the results are the same bits. A worker that fails or dies costs only
+speed: the caller extracts the frame itself, and an error that belongs to the input is raised there.
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+import os
+import sys
+from concurrent.futures import Future, ProcessPoolExecutor
+
+import torch
+
+__all__ = ["EvidenceProcess", "FrameLoader", "process_available"]
+
+
+def process_available() -> bool:
+    """Whether a worker process can start here: it is forked, which POSIX systems other than macOS
+    do safely (macOS forbids forking a process that has started threads)."""
+    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+
+
+class FrameLoader:
+    """``loader(k) -> images[s][c]``: frame ``k`` of every session and camera, a tensor or a reason
+    string (past the end, unusable frame), as the tracking loop reads them.
+
+    Args:
+        session_dirs: one folder per image source.
+        camera_names: the rig's cameras, in order.
+        colour: colour frames (3, H, W) RGB, else luminance (H, W).
+        allow_outside_meshes: passed to :func:`~torchtrack.io.open_session`.
+        sessions: the sessions already opened in this process (reused here, reopened elsewhere).
+    """
+
+    def __init__(self, session_dirs, camera_names, colour: bool = False, *, allow_outside_meshes: bool = False,
+                 sessions=None) -> None:
+        self.session_dirs = [str(d) for d in session_dirs]
+        self.camera_names = list(camera_names)
+        self.colour, self.allow = colour, allow_outside_meshes
+        self._pid = os.getpid() if sessions is not None else None
+        self._sessions = list(sessions) if sessions is not None else None
+
+    def sessions(self):
+        """This process's open sessions (opened on first use in a new process)."""
+        if self._sessions is None or self._pid != os.getpid():
+            from torchtrack.io import open_session
+
+            self._sessions = [open_session(d, allow_outside_meshes=self.allow) for d in self.session_dirs]
+            self._pid = os.getpid()
+        return self._sessions
+
+    def __call__(self, k: int):
+        import numpy as np
+
+        from torchtrack.io import FrameError
+
+        out = []
+        for s in self.sessions():
+            row = []
+            for c in self.camera_names:
+                if k >= s.n_frames:
+                    row.append("past the end of the session")
+                    continue
+                try:
+                    if s.has_masks:  # a precomputed silhouette replaces background subtraction
+                        row.append(torch.from_numpy(s.mask(c, k).astype(np.float32)))
+                    else:
+                        row.append(torch.from_numpy(s.frame(c, k, colour=self.colour)))
+                except FrameError as exc:
+                    row.append(f"unusable frame ({exc})")
+            out.append(row)
+        return out
+
+
+# what a forked worker inherits: its loader and extraction inputs, by token
+_STATE: dict[int, tuple] = {}
+_TOKENS = itertools.count()
+
+
+def _start_worker() -> None:
+    torch.set_num_threads(1)
+
+
+def _extract_frame(token: int, k: int, jobs: list[tuple], silhouettes: list[tuple]) -> dict:
+    """In the worker: frame ``k`` decoded, each ``(key, s, c, box, settings)`` of ``jobs`` extracted,
+    and for each ``(key, s, min_area_px)`` of ``silhouettes`` the whole-frame silhouettes of source
+    ``s``; ``{key: slim evidence or None where the image is a reason string}`` and ``{key: per camera
+    the cropped silhouette or None}``."""
+    from torchtrack.evidence import extract_evidence
+    from torchtrack.evidence.silhouette import subtract_background
+
+    loader, backgrounds, K, undistort = _STATE[token]
+    images = loader(k)
+    out = {}
+    for key, s, c, box, config in jobs:
+        img = images[s][c]
+        if isinstance(img, str):
+            out[key] = None
+            continue
+        out[key] = _slim(extract_evidence(img, backgrounds[s][c], K[c], box, config, undistort=undistort[c]))
+    for key, s, min_area_px in silhouettes:
+        out[key] = [None if isinstance(img, str) else
+                    _crop(subtract_background(img, backgrounds[s][c], None, min_area_px=min_area_px)[1])
+                    for c, img in enumerate(images[s])]
+    return out
+
+
+def _crop(mask: torch.Tensor) -> dict:
+    """A boolean image as its bounding box's crop (what goes through the pipe)."""
+    rows, cols = mask.any(1).nonzero().flatten(), mask.any(0).nonzero().flatten()
+    if rows.numel() == 0:
+        return {"shape": tuple(mask.shape), "roi": (0, 0, 0, 0), "crop": mask[:0, :0].clone()}
+    x0, y0, x1, y1 = int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+    return {"shape": tuple(mask.shape), "roi": (x0, y0, x1, y1), "crop": mask[y0:y1, x0:x1].clone()}
+
+
+def _uncrop(d: dict) -> torch.Tensor:
+    x0, y0, x1, y1 = d["roi"]
+    mask = torch.zeros(d["shape"], dtype=torch.bool)
+    mask[y0:y1, x0:x1] = d["crop"]
+    return mask
+
+
+def _slim(e) -> dict:
+    """What the tracking loop reads of a :class:`~torchtrack.evidence.CameraEvidence`, with the silhouette
+    cropped to the processed box (the rest of it is False)."""
+    x0, y0, x1, y1 = e.roi
+    return {"shape": tuple(e.silhouette.shape), "roi": e.roi, "crop": e.silhouette[y0:y1, x0:x1].clone(),
+            "z": e.z, "tangents": e.tangents, "normals_2d": e.normals_2d, "k_z": e.k_z, "weights": e.weights,
+            "contour_id": e.contour_id, "is_hole": e.is_hole, "dtype": e.diff.dtype}
+
+
+def _unslim(d: dict):
+    """The :class:`~torchtrack.evidence.CameraEvidence` of :func:`_slim`'s dict; its ``diff`` and
+    ``curves`` are left empty (the tracking loop does not read them)."""
+    from torchtrack.evidence import CameraEvidence
+
+    return CameraEvidence(silhouette=_uncrop(d), diff=torch.zeros(0, 0, dtype=d["dtype"]), roi=d["roi"], z=d["z"],
+                          tangents=d["tangents"], normals_2d=d["normals_2d"], k_z=d["k_z"], weights=d["weights"],
+                          contour_id=d["contour_id"], is_hole=d["is_hole"])
+
+
+class _Part:
+    """One key of a frame's future in the worker: ``result()`` is its evidence (or its list of
+    silhouettes), or None where the worker had none or failed (the caller then computes it itself)."""
+
+    def __init__(self, frame: Future, key, convert) -> None:
+        self.frame, self.key, self.convert = frame, key, convert
+
+    def result(self):
+        try:
+            d = self.frame.result()[self.key]
+        except Exception:  # the worker failed or died: the caller extracts the frame itself
+            return None
+        return None if d is None else self.convert(d)
+
+    def cancel(self) -> bool:
+        return self.frame.cancel()
+
+
+class EvidenceProcess:
+    """One worker process that decodes frames with ``loader`` and extracts their evidence.
+
+    Args:
+        loader: the :class:`FrameLoader` of the tracker's image sources.
+        backgrounds: ``backgrounds[s][c]``, the background models.
+        K: (C, 3, 3) intrinsics.
+        undistort: per camera, the undistortion or None.
+    """
+
+    def __init__(self, loader: FrameLoader, backgrounds, K, undistort) -> None:
+        self.token = next(_TOKENS)
+        _STATE[self.token] = (loader, backgrounds, K, tuple(undistort))
+        # forked on the first submit, it inherits _STATE; nothing it needs is pickled
+        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
+                                         initializer=_start_worker)
+
+    def submit(self, k: int, jobs: list[tuple], silhouettes: list[tuple] = ()) -> dict:
+        """Start frame ``k``'s ``jobs`` ``(key, source, camera, box, settings)`` and whole-frame
+        ``silhouettes`` ``(key, source, min_area_px)``: ``{key: part}``, each with ``cancel()`` and
+        ``result()``: the :class:`~torchtrack.evidence.CameraEvidence`, or the list of every camera's
+        silhouette (H, W) bool (None without an image), or None (compute it yourself)."""
+        try:
+            frame = self._pool.submit(_extract_frame, self.token, k, list(jobs), list(silhouettes))
+        except RuntimeError:  # a broken or shut-down pool: no look-ahead
+            return {}
+        parts = {job[0]: _Part(frame, job[0], _unslim) for job in jobs}
+        for key, *_ in silhouettes:
+            parts[key] = _Part(frame, key, lambda masks: [None if m is None else _uncrop(m) for m in masks])
+        return parts
+
+    def close(self) -> None:
+        """Stop the worker."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        _STATE.pop(self.token, None)
