@@ -182,9 +182,16 @@ def _match_by_loops(obs, app, node_part, eps, camera_mask, max_distance):
     return node, valid
 
 
+@pytest.mark.parametrize("method,neighbours", [("dense", 8), ("kdtree", 8), ("kdtree", 1), ("kdtree", 3)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_match_points_agrees_with_a_loop_over_candidates(dtype):
+def test_match_points_agrees_with_a_loop_over_candidates(dtype, method, neighbours, monkeypatch):
+    """Dense scores and k-d trees (with few neighbours, most points fall back to every candidate) find
+    what a loop over the candidates finds."""
     from types import SimpleNamespace
+
+    import torchtrack.matching
+
+    monkeypatch.setattr(torchtrack.matching, "KDTREE_NEIGHBOURS", neighbours)
 
     g = torch.Generator().manual_seed(3)
     B, C, S, N, P = 2, 2, 25, 60, 3
@@ -208,7 +215,8 @@ def test_match_points_agrees_with_a_loop_over_candidates(dtype):
     def cast(ns):
         return type(ns)(**{k: v.to(dtype) if v.is_floating_point() else v for k, v in vars(ns).items()})
 
-    m = match_points(cast(obs), cast(app), node_part, eps, camera_mask=camera_mask, max_distance_px=8.0, chunk=1)
+    m = match_points(cast(obs), cast(app), node_part, eps, camera_mask=camera_mask, max_distance_px=8.0, chunk=1,
+                     method=method)
     assert ref_valid.any() and not ref_valid.all()
     assert torch.equal(m.valid, ref_valid)
     assert torch.equal(m.node[ref_valid], ref_node[ref_valid])

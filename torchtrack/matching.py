@@ -112,6 +112,7 @@ def match_points(
     eps_scale: float | torch.Tensor = 1.0,
     max_distance_px: float | torch.Tensor = 20.0,
     chunk: int = 8,
+    method: str = "auto",
 ) -> Matches:
     """MatchPoints and MeasureDifference for every camera at once.
 
@@ -125,6 +126,11 @@ def match_points(
         eps_scale: multiplies epsilon_i: a float, or (B,) one value per batch element.
         max_distance_px: points farther than this from every candidate apply no force: a float, or (B,).
         chunk: batch elements processed at once (bounds the (S, N) distance matrices).
+        method: ``"dense"`` scores every contour point against every candidate (one matrix per camera,
+            fast on a GPU); ``"kdtree"`` asks a k-d tree (scipy) for each point's nearest candidates within
+            ``max_distance_px`` and scores only those, falling back to all of them for a point whose
+            :data:`KDTREE_NEIGHBOURS` nearest all fail the theorem's test: the same matches, several times
+            faster on a CPU. ``"auto"``: k-d trees on the CPU, dense elsewhere.
 
     Returns:
         The :class:`Matches`.
@@ -137,6 +143,75 @@ def match_points(
         cand = cand & camera_mask[:, :, node_part]
     node = torch.zeros(B, C, S, dtype=torch.long, device=obs.z.device)
     distance = torch.full((B, C, S), float("inf"), dtype=obs.z.dtype, device=obs.z.device)
+    max_distance = torch.as_tensor(max_distance_px, dtype=distance.dtype, device=distance.device)
+    if method == "auto":
+        method = "kdtree" if obs.z.device.type == "cpu" else "dense"
+    if method == "kdtree":
+        _nearest_by_kdtree(obs, appearance, cand, eps, max_distance.reshape(-1).expand(B), node, distance)
+    elif method == "dense":
+        _nearest_dense(obs, appearance, cand, eps, chunk, node, distance)
+    else:
+        raise ValueError(f"method must be 'auto', 'kdtree' or 'dense', got {method!r}")
+    valid = obs.mask & (distance <= max_distance.reshape(-1, 1, 1).expand(B, 1, 1))
+    node = torch.where(valid, node, torch.zeros_like(node))
+    uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))
+    n_m = torch.gather(appearance.n_cam, 2, node.unsqueeze(-1).expand(B, C, S, 3))
+    zero2 = torch.zeros_like(uv_m)
+    f_im = torch.where(valid.unsqueeze(-1), obs.z - uv_m, zero2)
+    f_3d = torch.where(valid.unsqueeze(-1), n_m - obs.k, torch.zeros_like(n_m))
+    distance = torch.where(valid, distance, torch.zeros_like(distance))
+    return Matches(node, valid, f_im, f_3d, distance)
+
+
+#: the nearest candidates a k-d tree hands each contour point (:func:`match_points`)
+KDTREE_NEIGHBOURS = 8
+
+
+def _nearest_by_kdtree(obs, appearance, cand, eps, max_distance, node, distance) -> None:
+    """Writes into ``node`` and ``distance`` (B, C, S) each point's nearest candidate that passes
+    n . k_z >= epsilon_i, among those within ``max_distance`` (B,) (farther: distance inf)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    B, C, S = obs.mask.shape
+    for b in range(B):
+        bound = float(max_distance[b])
+        for c in range(C):
+            idx = torch.nonzero(cand[b, c]).flatten()
+            Nc = int(idx.numel())
+            if Nc == 0 or S == 0:
+                continue
+            uv_c = appearance.uv[b, c].index_select(0, idx)
+            n_c = appearance.n_cam[b, c].index_select(0, idx)
+            eps_c = eps[b].index_select(0, idx)
+            k = min(KDTREE_NEIGHBOURS, Nc)
+            tree = cKDTree(uv_c.detach().double().numpy())
+            z = obs.z[b, c]
+            d, j = tree.query(z.detach().double().numpy(), k=k, distance_upper_bound=bound * (1 + 1e-9) + 1e-9)
+            d, j = np.asarray(d).reshape(S, k), np.asarray(j).reshape(S, k)
+            found = torch.from_numpy(j < Nc)
+            jj = torch.from_numpy(np.where(j < Nc, j, 0))
+            passes = found & ((obs.k[b, c].unsqueeze(1) * n_c[jj]).sum(-1) >= eps_c[jj])
+            first = passes.to(torch.int8).argmax(1)  # the nearest that passes (k-d trees sort by distance)
+            hit = passes.any(1)
+            rows = torch.arange(S)
+            best_j = jj[rows, first]
+            best_d = torch.from_numpy(d)[rows, first].to(distance.dtype)
+            node[b, c] = torch.where(hit, idx[best_j], 0)
+            distance[b, c] = torch.where(hit, best_d, float("inf"))
+            more = torch.nonzero(~hit & found[:, -1]).flatten()  # all k nearest failed: look at every one
+            if more.numel():
+                d2 = (z[more].unsqueeze(1) - uv_c.unsqueeze(0)).square().sum(-1)
+                fails = (obs.k[b, c, more] @ n_c.T) < eps_c
+                d2 = d2.masked_fill(fails, float("inf"))
+                best, arg = d2.min(1)
+                node[b, c, more] = torch.where(torch.isfinite(best), idx[arg], 0)
+                distance[b, c, more] = best.sqrt()
+
+
+def _nearest_dense(obs, appearance, cand, eps, chunk: int, node, distance) -> None:
+    """:func:`_nearest_by_kdtree` by one score matrix per camera and chunk of batch elements (no bound)."""
+    B, C, S = obs.mask.shape
     big = 1e30  # added to the score of the candidates that fail n . k_z >= epsilon_i
     # per camera and chunk of batch elements, only that camera's occluding-contour candidates enter the
     # (S, Nc) score matrices: gathered in node order, padded with candidates that pass no test. The
@@ -166,16 +241,6 @@ def match_points(
             d = (best + (z_c * z_c).sum(-1)).clamp_(min=0.0).sqrt_()
             node[sl, c] = torch.gather(order, 1, idx)
             distance[sl, c] = torch.where(best < 0.5 * big, d, float("inf"))
-    max_distance = torch.as_tensor(max_distance_px, dtype=distance.dtype, device=distance.device)
-    valid = obs.mask & (distance <= max_distance.reshape(-1, 1, 1).expand(B, 1, 1))
-    node = torch.where(valid, node, torch.zeros_like(node))
-    uv_m = torch.gather(appearance.uv, 2, node.unsqueeze(-1).expand(B, C, S, 2))
-    n_m = torch.gather(appearance.n_cam, 2, node.unsqueeze(-1).expand(B, C, S, 3))
-    zero2 = torch.zeros_like(uv_m)
-    f_im = torch.where(valid.unsqueeze(-1), obs.z - uv_m, zero2)
-    f_3d = torch.where(valid.unsqueeze(-1), n_m - obs.k, torch.zeros_like(n_m))
-    distance = torch.where(valid, distance, torch.zeros_like(distance))
-    return Matches(node, valid, f_im, f_3d, distance)
 
 
 def contour_measurements(

@@ -99,7 +99,12 @@ class RunLogger:
 
     def log(self, report, rows: list[int] | None = None) -> None:
         """Log one frame: writer i logs batch row ``rows[i]`` (default: row i), and with hypotheses the
-        ``hyp/...`` scalars of its session (its best row's weight, how many hypotheses carry weight)."""
+        ``hyp/...`` scalars of its session (its best row's weight, how many hypotheses carry weight).
+
+        Every value of a frame goes into one event (one summary with a value per tag), which TensorBoard
+        reads as separate series: a frame has several hundred of them."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
         k = report.frame
         m = report.matches
         mask = report.camera_mask.detach().cpu()
@@ -107,33 +112,41 @@ class RunLogger:
         obs = None if report.observability is None else report.observability.detach().cpu()
         rows = list(range(len(self.writers))) if rows is None else rows
         for g, (b, w) in enumerate(zip(rows, self.writers)):
+            values: list = []
+
+            def scalar(tag: str, value, values=values) -> None:
+                values.append(Summary.Value(tag=tag, simple_value=float(value)))
+
             if report.log_weights is not None:  # the K hypotheses of session g are rows g K .. g K + K - 1
                 K = len(report.log_weights) // len(rows)
                 weights = report.log_weights[g * K:(g + 1) * K].exp()
-                w.add_scalar("hyp/best_weight", float(weights.max()), k)
-                w.add_scalar("hyp/weighted", int((weights > 1e-3).sum()), k)
+                scalar("hyp/best_weight", weights.max())
+                scalar("hyp/weighted", (weights > 1e-3).sum())
             if report.update is not None:
                 up = report.update
-                w.add_scalar("filter/innovation_norm", float(up.mahalanobis[b]), k)
-                w.add_scalar("filter/used", int(up.n_used[b]), k)
-                w.add_scalar("filter/gated", int(up.gated[b].sum()), k)
+                scalar("filter/innovation_norm", up.mahalanobis[b])
+                scalar("filter/used", up.n_used[b])
+                scalar("filter/gated", up.gated[b].sum())
                 if report.mean_nis is not None:
-                    w.add_scalar("filter/mean_nis", float(report.mean_nis[b]), k)
-            w.add_scalar("filter/cov_trace_q", float((report.q_std[b] ** 2).sum()), k)
+                    scalar("filter/mean_nis", report.mean_nis[b])
+            scalar("filter/cov_trace_q", (report.q_std[b] ** 2).sum())
             sel, vis_b = mask[b].to(torch.float64).tolist(), vis[b].to(torch.float64).tolist()
             obs_b = None if obs is None else obs[b].to(torch.float64).tolist()
             for c, cam in enumerate(self.cams):
                 for p, part in enumerate(self.parts):
-                    w.add_scalar(f"selection/{part}/{cam}", sel[c][p], k)
-                    w.add_scalar(f"visibility/{part}/{cam}", vis_b[c][p], k)
+                    scalar(f"selection/{part}/{cam}", sel[c][p])
+                    scalar(f"visibility/{part}/{cam}", vis_b[c][p])
                     if obs_b is not None:
-                        w.add_scalar(f"observability/{part}/{cam}", obs_b[c][p], k)
+                        scalar(f"observability/{part}/{cam}", obs_b[c][p])
             for tags, matches in ((("force", "force3d"), m), (("inner_force", "inner_force3d"), report.inner_matches)):
                 if matches is not None:
-                    self._log_forces(w, k, tags, force_stats(matches, b, report.node_part, len(self.parts)))
+                    self._forces(values, tags, force_stats(matches, b, report.node_part, len(self.parts)))
+            w._get_file_writer().add_summary(Summary(value=values), k)
 
-    def _log_forces(self, w, k: int, tags: tuple[str, str], stats: ForceStats) -> None:
-        """Count, mean and histogram of |f_im|, and mean |f_3D|, per part and camera."""
+    def _forces(self, values: list, tags: tuple[str, str], stats: ForceStats) -> None:
+        """Count, mean and histogram of |f_im|, and mean |f_3D|, per part and camera, appended to ``values``."""
+        from tensorboard.compat.proto.summary_pb2 import HistogramProto, Summary
+
         prefix, prefix3d = tags
         count, mean, mean3 = stats.count.tolist(), stats.mean.tolist(), stats.mean_3d.tolist()
         lo, hi, total, squares = (t.tolist() for t in (stats.min, stats.max, stats.sum, stats.sum_squares))
@@ -143,13 +156,14 @@ class RunLogger:
                 continue
             for p, part in enumerate(self.parts):
                 n = count[c][p]
-                w.add_scalar(f"{prefix}/{part}/{cam}/count", n, k)
+                values.append(Summary.Value(tag=f"{prefix}/{part}/{cam}/count", simple_value=float(n)))
                 if n == 0:
                     continue
-                w.add_scalar(f"{prefix}/{part}/{cam}/mean_px", mean[c][p], k)
-                w.add_scalar(f"{prefix3d}/{part}/{cam}/mean", mean3[c][p], k)
-                w.add_histogram_raw(f"{prefix}/{part}/{cam}/magnitude_px", lo[c][p], hi[c][p], n, total[c][p],
-                                    squares[c][p], limits, hist[c][p], k)
+                values.append(Summary.Value(tag=f"{prefix}/{part}/{cam}/mean_px", simple_value=mean[c][p]))
+                values.append(Summary.Value(tag=f"{prefix3d}/{part}/{cam}/mean", simple_value=mean3[c][p]))
+                histo = HistogramProto(min=lo[c][p], max=hi[c][p], num=n, sum=total[c][p], sum_squares=squares[c][p],
+                                       bucket_limit=limits, bucket=hist[c][p])
+                values.append(Summary.Value(tag=f"{prefix}/{part}/{cam}/magnitude_px", histo=histo))
 
     def close(self) -> None:
         for w in self.writers:
