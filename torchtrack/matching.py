@@ -169,44 +169,62 @@ KDTREE_NEIGHBOURS = 8
 
 def _nearest_by_kdtree(obs, appearance, cand, eps, max_distance, node, distance) -> None:
     """Writes into ``node`` and ``distance`` (B, C, S) each point's nearest candidate that passes
-    n . k_z >= epsilon_i, among those within ``max_distance`` (B,) (farther: distance inf)."""
+    n . k_z >= epsilon_i, among those within ``max_distance`` (B,) (farther: distance inf).
+
+    In numpy, whose calls on these few hundred points cost a fraction of torch's: a k-d tree per
+    camera gives every point its :data:`KDTREE_NEIGHBOURS` nearest candidates, sorted by distance;
+    the first that passes is the match. A point whose neighbours all lie within the bound and all
+    fail asks for eight times as many, then for every candidate."""
     import numpy as np
     from scipy.spatial import cKDTree
 
     B, C, S = obs.mask.shape
+    if S == 0:
+        return
+    uv = appearance.uv.detach().cpu().numpy()
+    n_cam = appearance.n_cam.detach().cpu().numpy()
+    z_all, k_all = obs.z.detach().cpu().numpy(), obs.k.detach().cpu().numpy()
+    eps_all, cand_all = eps.detach().cpu().numpy(), cand.detach().cpu().numpy()
+    mask_all = obs.mask.detach().cpu().numpy()
+    node_out = np.zeros((B, C, S), dtype=np.int64)
+    dist_out = np.full((B, C, S), np.inf, dtype=z_all.dtype)
     for b in range(B):
-        bound = float(max_distance[b])
+        bound = float(max_distance[b]) * (1 + 1e-9) + 1e-9
         for c in range(C):
-            idx = torch.nonzero(cand[b, c]).flatten()
-            Nc = int(idx.numel())
-            if Nc == 0 or S == 0:
+            idx = np.flatnonzero(cand_all[b, c])
+            Nc = len(idx)
+            if Nc == 0:
                 continue
-            uv_c = appearance.uv[b, c].index_select(0, idx)
-            n_c = appearance.n_cam[b, c].index_select(0, idx)
-            eps_c = eps[b].index_select(0, idx)
-            k = min(KDTREE_NEIGHBOURS, Nc)
-            tree = cKDTree(uv_c.detach().double().numpy())
-            z = obs.z[b, c]
-            d, j = tree.query(z.detach().double().numpy(), k=k, distance_upper_bound=bound * (1 + 1e-9) + 1e-9)
-            d, j = np.asarray(d).reshape(S, k), np.asarray(j).reshape(S, k)
-            found = torch.from_numpy(j < Nc)
-            jj = torch.from_numpy(np.where(j < Nc, j, 0))
-            passes = found & ((obs.k[b, c].unsqueeze(1) * n_c[jj]).sum(-1) >= eps_c[jj])
-            first = passes.to(torch.int8).argmax(1)  # the nearest that passes (k-d trees sort by distance)
-            hit = passes.any(1)
-            rows = torch.arange(S)
-            best_j = jj[rows, first]
-            best_d = torch.from_numpy(d)[rows, first].to(distance.dtype)
-            node[b, c] = torch.where(hit, idx[best_j], 0)
-            distance[b, c] = torch.where(hit, best_d, float("inf"))
-            more = torch.nonzero(~hit & found[:, -1]).flatten()  # all k nearest failed: look at every one
-            if more.numel():
-                d2 = (z[more].unsqueeze(1) - uv_c.unsqueeze(0)).square().sum(-1)
-                fails = (obs.k[b, c, more] @ n_c.T) < eps_c
-                d2 = d2.masked_fill(fails, float("inf"))
-                best, arg = d2.min(1)
-                node[b, c, more] = torch.where(torch.isfinite(best), idx[arg], 0)
-                distance[b, c, more] = best.sqrt()
+            uv_c, n_c, eps_c = uv[b, c, idx], n_cam[b, c, idx], eps_all[b, idx]
+            z, k = z_all[b, c], k_all[b, c]
+            rows = np.flatnonzero(mask_all[b, c])  # the points (not the padding)
+            if len(rows) == 0:
+                continue
+            tree = cKDTree(uv_c)
+            for n_neighbours in (KDTREE_NEIGHBOURS, 8 * KDTREE_NEIGHBOURS):
+                kq = min(n_neighbours, Nc)
+                d, j = tree.query(z[rows], k=kq, distance_upper_bound=bound)
+                d, j = d.reshape(len(rows), kq), j.reshape(len(rows), kq)
+                found = j < Nc
+                jj = np.where(found, j, 0)
+                passes = found & (np.einsum("sd,skd->sk", k[rows], n_c[jj]) >= eps_c[jj])
+                first = passes.argmax(1)  # the nearest that passes
+                hit = passes.any(1)
+                at = np.arange(len(rows))
+                node_out[b, c, rows[hit]] = idx[jj[at, first][hit]]
+                dist_out[b, c, rows[hit]] = d[at, first][hit]
+                rows = rows[~hit & found[:, -1]]  # all neighbours within the bound failed: ask for more
+                if len(rows) == 0 or kq == Nc:
+                    break
+            if len(rows) and kq < Nc:  # still unresolved: every candidate
+                d2 = ((z[rows, None, :] - uv_c[None]) ** 2).sum(-1)
+                d2[(k[rows] @ n_c.T) < eps_c] = np.inf
+                arg = d2.argmin(1)
+                best = d2[np.arange(len(rows)), arg]
+                node_out[b, c, rows] = np.where(np.isfinite(best), idx[arg], 0)
+                dist_out[b, c, rows] = np.sqrt(best)
+    node.copy_(torch.from_numpy(node_out))
+    distance.copy_(torch.from_numpy(dist_out))
 
 
 def _nearest_dense(obs, appearance, cand, eps, chunk: int, node, distance) -> None:
