@@ -107,6 +107,24 @@ def test_projection_with_distortion_matches_opencv_formula_and_kornia():
     assert_close(distort_points(ideal, cams.K, cams.dist), uv)
 
 
+@pytest.mark.parametrize("distorted", [False, True])
+def test_posed_points_project_as_their_world_positions(distorted):
+    """Points fixed in moving frames: the folded (3, 4) matrices give the pixels and validity of the
+    posed points' plain projection, a point behind a camera included."""
+    from torchtrack.model.body import BodyModel
+
+    torch.manual_seed(5)
+    cams = rig(distorted=distorted, skew=True)
+    T = torch.stack([BodyModel.root_transform(torch.rand(3) - 0.5, torch.rand(3) - 0.5).to(F64) for _ in range(4)])
+    pts = (torch.rand(30, 3, dtype=F64) - 0.5) * 0.4
+    pts[0] = (torch.tensor([0.0, 0.0, 6.0], dtype=F64) - T[0, :3, 3]) @ T[0, :3, :3]  # posed: above the top camera
+    uv, valid = cams.project_posed(T, pts)
+    X = torch.einsum("nij,mj->nmi", T[:, :3, :3], pts) + T[:, None, :3, 3]
+    uv_ref, valid_ref = cams.project(X, return_valid=True)
+    assert uv.shape == (4, 4, 30, 2) and torch.equal(valid, valid_ref) and not bool(valid.all())
+    assert_close(uv[valid], uv_ref[valid], atol=1e-9, rtol=1e-12)
+
+
 def test_world_to_camera_and_centres():
     cams = rig()
     X = points_in_view(5)

@@ -610,6 +610,29 @@ class Cameras:
             out += (self.valid_camera_points(Xc),)
         return out if len(out) > 1 else uv
 
+    def project_posed(self, T: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pixels of points fixed in moving frames: ``points`` (M, 3) in each frame ``T`` (N, 4, 4), seen
+        by every camera, as :meth:`project` of the posed points with ``return_valid``.
+
+        Without distortion the pose, the extrinsics and the intrinsics fold into one (3, 4) matrix
+        per frame and camera, and the M points take one matrix product instead of a chain of
+        elementwise passes over (N, C, M) tensors: what a pose search, scoring hundreds of poses of a
+        part's thousands of surface samples, spends its time on.
+
+        Returns:
+            uv: (N, C, M, 2) and valid: (N, C, M).
+        """
+        if not self._distortion_free:
+            X = torch.einsum("nij,mj->nmi", T[:, :3, :3], points) + T[:, None, :3, 3]
+            return self.project(X, return_valid=True)
+        Rt = torch.cat([self.R.to(T), self.t.to(T).unsqueeze(-1)], -1)  # (C, 3, 4)
+        A = torch.einsum("cij,cjk,nkl->ncil", self.K.to(T), Rt, T)  # (N, C, 3, 4); K's last row is (0, 0, 1)
+        h = A[..., :3] @ points.to(T).T + A[..., 3:]  # (N, C, 3, M): (z u, z v, z)
+        z = h[:, :, 2]
+        eps = min_depth(T.dtype)
+        zc = z.clamp(min=eps)
+        return torch.stack([h[:, :, 0] / zc, h[:, :, 1] / zc], -1), z > eps
+
     def projection_jacobian(self, Xc: torch.Tensor) -> torch.Tensor:
         """Analytic ``d uv / d Xc``: the paper's ``H`` including distortion.
 

@@ -137,8 +137,7 @@ class SilhouetteScorer:
         in the grid; ``poses`` (N, L, 4, 4) are the link poses at ``q`` where the caller has them."""
         with torch.no_grad():
             T = (self.model.link_poses(q, self.root) if poses is None else poses)[:, self.part_link[p]]  # (N, 4, 4)
-            X = torch.einsum("nij,mj->nmi", T[:, :3, :3], self.points[p]) + T[:, None, :3, 3]
-            uv, valid = self.cameras.project(X, return_valid=True)  # (N, C, M, 2), (N, C, M)
+            uv, valid = self.cameras.project_posed(T, self.points[p])  # (N, C, M, 2), (N, C, M)
         cell = (uv * self.scale).floor().to(device="cpu", dtype=torch.int32)
         x, y = cell[..., 0], cell[..., 1]
         ok = valid.cpu() & (x >= 0) & (x < self.w) & (y >= 0) & (y < self.h)
