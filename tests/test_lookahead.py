@@ -57,7 +57,9 @@ def test_a_failing_worker_costs_only_speed(sessions, tmp_path, monkeypatch):
         raise RuntimeError("the worker failed")
 
     monkeypatch.setattr(lookahead, "_slim", broken)  # the worker, forked after this, inherits it
-    q, st, _ = _run(sessions[0], tmp_path / "broken", prefetch="process")
+    monkeypatch.setattr(lookahead, "_WARNED", [])
+    with pytest.warns(RuntimeWarning, match="evidence worker process failed .*the worker failed"):
+        q, st, _ = _run(sessions[0], tmp_path / "broken", prefetch="process")
     np.testing.assert_array_equal(q, q_off)
     assert st == st_off
 

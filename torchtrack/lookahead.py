@@ -90,6 +90,20 @@ class FrameLoader:
         return out
 
 
+_WARNED: list[bool] = []
+
+
+def _warn_once(exc: BaseException) -> None:
+    """One warning per process that the worker failed: the run goes on, slower, with the same results."""
+    if not _WARNED:
+        _WARNED.append(True)
+        import warnings
+
+        warnings.warn(f"the evidence worker process failed ({type(exc).__name__}: {exc}); the frames' evidence "
+                      "is extracted in the tracking thread instead (same results, slower)", RuntimeWarning,
+                      stacklevel=3)
+
+
 # what a forked worker inherits: its loader and extraction inputs, by token
 _STATE: dict[int, tuple] = {}
 _TOKENS = itertools.count()
@@ -168,7 +182,8 @@ class _Part:
     def result(self):
         try:
             d = self.frame.result()[self.key]
-        except Exception:  # the worker failed or died: the caller extracts the frame itself
+        except Exception as exc:  # the worker failed or died: the caller extracts the frame itself
+            _warn_once(exc)
             return None
         return None if d is None else self.convert(d)
 
@@ -200,7 +215,8 @@ class EvidenceProcess:
         silhouette (H, W) bool (None without an image), or None (compute it yourself)."""
         try:
             frame = self._pool.submit(_extract_frame, self.token, k, list(jobs), list(silhouettes))
-        except RuntimeError:  # a broken or shut-down pool: no look-ahead
+        except Exception as exc:  # a broken pool, or a process that may not fork: no look-ahead
+            _warn_once(exc)
             return {}
         parts = {job[0]: _Part(frame, job[0], _unslim) for job in jobs}
         for key, *_ in silhouettes:
