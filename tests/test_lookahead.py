@@ -21,9 +21,24 @@ QUIET = TrackerConfig().replace(output={"progress": False, "tensorboard": False}
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("ahead")
-    a = synthesize("groove", root / "a", frames=8, size=(320, 240), seed=3, progress=False)
-    b = synthesize("twoarm", root / "b", frames=8, size=(320, 240), seed=4, progress=False)
+    a = synthesize("groove", root / "a", frames=12, size=(320, 240), seed=3, progress=False)
+    b = synthesize("twoarm", root / "b", frames=12, size=(320, 240), seed=4, progress=False)
+    _warm_fork_server(b)
     return a, b
+
+
+def _warm_fork_server(session: Path) -> None:
+    """Start the fork server once (it imports torch), so that the runs' workers start in a fraction
+    of a second and deliver within their few frames."""
+    from torchtrack.io import open_session
+
+    sess = open_session(session)
+    loader = lookahead.FrameLoader([session], sess.cameras.names, sessions=[sess])
+    process = lookahead.EvidenceProcess(loader, [[None] * len(sess.cameras)], torch.eye(3).expand(3, 3, 3), [None] * 3)
+    try:
+        assert process.ready(timeout=120)
+    finally:
+        process.close()
 
 
 def _run(session, out: Path, **evidence) -> tuple[np.ndarray, list]:
@@ -39,7 +54,9 @@ def test_the_look_ahead_changes_no_result(sessions, tmp_path, which):
     session = sessions[which]
     q_off, st_off, _ = _run(session, tmp_path / "off", prefetch="off")
     q_thread, st_thread, _ = _run(session, tmp_path / "thread", prefetch="thread")
+    taken = lookahead.TAKEN["extractions"]
     q_proc, st_proc, _ = _run(session, tmp_path / "process", prefetch="process")
+    assert lookahead.TAKEN["extractions"] > taken  # the worker delivered frames, which the run took
     np.testing.assert_array_equal(q_thread, q_off)
     np.testing.assert_array_equal(q_proc, q_off)
     assert st_thread == st_off and st_proc == st_off
@@ -53,10 +70,9 @@ def test_a_failing_worker_costs_only_speed(sessions, tmp_path, monkeypatch):
     the results are those of a run without it."""
     q_off, st_off, _ = _run(sessions[0], tmp_path / "off", prefetch="off")
 
-    def broken(*args, **kwargs):
-        raise RuntimeError("the worker failed")
+    from torchtrack.testing import failing_worker
 
-    monkeypatch.setattr(lookahead, "_slim", broken)  # the worker, forked after this, inherits it
+    monkeypatch.setattr(lookahead, "_extract_frame", failing_worker)  # the worker imports it by name
     monkeypatch.setattr(lookahead, "_WARNED", [])
     with pytest.warns(RuntimeWarning, match="evidence worker process failed .*the worker failed"):
         q, st, _ = _run(sessions[0], tmp_path / "broken", prefetch="process")
@@ -81,8 +97,9 @@ def test_the_worker_decodes_and_crops_as_the_tracking_thread(sessions):
         ev = tr.images
         process = lookahead.EvidenceProcess(loader, ev.backgrounds, ev.K, ev.undistort)
         try:
-            parts = process.submit(5, [], [(("silhouettes", 0), 0, ev.min_area_px)])
-            masks = parts[("silhouettes", 0)].result()
+            part = process.submit(5, [], [(("silhouettes", 0), 0, ev.min_area_px)])[("silhouettes", 0)]
+            part.frame.result(timeout=120)  # a result is taken without waiting only once the worker is warm
+            masks = part.result()
         finally:
             process.close()
         images = loader(5)

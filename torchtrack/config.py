@@ -198,7 +198,8 @@ class EvidenceSettings:
             can then be extracted while this frame is tracked (with ``workers`` above 1), off the
             tracking thread. 0 extracts every frame in its own regions.
         prefetch: where the next frame's evidence is extracted ahead: ``"process"``, a worker process
-            that decodes it too (Linux; elsewhere as ``"thread"``), ``"thread"``, the evidence threads,
+            that decodes it too (Linux, from a fork server; elsewhere as ``"thread"``; the frames before
+            it has started are extracted in the tracking thread), ``"thread"``, the evidence threads,
             which contend with the tracking thread for Python's interpreter lock, or ``"off"``. The
             results do not depend on it.
         colour: subtract the background in colour where frames and plate have it (the largest

@@ -10,13 +10,18 @@ A worker process has its own interpreter:
 
 * :class:`FrameLoader` decodes frame k of every session; it reopens the sessions in whichever
   process calls it, so that no file or decoder is shared across a fork.
-* :class:`EvidenceProcess` is one forked worker with the tracker's background models, intrinsics
-  and undistortion, which decodes the frame itself and returns each camera's evidence with the
+* :class:`EvidenceProcess` is one worker with the tracker's background models, intrinsics and
+  undistortion, which decodes the frame itself and returns each camera's evidence with the
   silhouette cropped to its box (a few hundred kB per frame through the pipe).
 
-The worker runs the same code on the same inputs in one torch thread, as the tracking thread
-does with ``--threads 1``; the results are the same bits. A worker that fails or dies costs only
-speed: the caller extracts the frame itself, and an error that belongs to the input is raised there.
+The worker comes from a fork server (a clean process started once, which forks the workers), not
+from a fork of the tracking process: a fork inherits the locks of every other thread, and a video
+decoder's threads (PyAV's) left one held, which hung the child. Until its first frame is back
+(the fork server imports torch once, in about two seconds) the tracking thread extracts the frames
+itself, and a worker silent for :data:`WORKER_TIMEOUT_S` is given up. The worker runs the same code
+on the same inputs in one torch thread, as the tracking thread does with ``--threads 1``; the
+results are the same bits. A worker that fails or dies costs only speed: the caller extracts the
+frame itself, and an error that belongs to the input is raised there.
 """
 
 from __future__ import annotations
@@ -32,10 +37,17 @@ import torch
 __all__ = ["EvidenceProcess", "FrameLoader", "process_available"]
 
 
+#: Seconds the tracking thread waits for a frame from a worker that has delivered before, then gives it up.
+WORKER_TIMEOUT_S = 120.0
+
+#: Extractions this process took from workers (for benchmarks and tests: whether the look-ahead ran).
+TAKEN = {"extractions": 0}
+
+
 def process_available() -> bool:
-    """Whether a worker process can start here: it is forked, which POSIX systems other than macOS
-    do safely (macOS forbids forking a process that has started threads)."""
-    return sys.platform.startswith("linux") and "fork" in multiprocessing.get_all_start_methods()
+    """Whether a worker process can start here: from a fork server, on Linux (elsewhere the threads
+    extract ahead)."""
+    return sys.platform.startswith("linux") and "forkserver" in multiprocessing.get_all_start_methods()
 
 
 class FrameLoader:
@@ -57,6 +69,9 @@ class FrameLoader:
         self.colour, self.allow = colour, allow_outside_meshes
         self._pid = os.getpid() if sessions is not None else None
         self._sessions = list(sessions) if sessions is not None else None
+
+    def __getstate__(self) -> dict:  # another process opens its own sessions
+        return {**self.__dict__, "_pid": None, "_sessions": None}
 
     def sessions(self):
         """This process's open sessions (opened on first use in a new process)."""
@@ -104,13 +119,14 @@ def _warn_once(exc: BaseException) -> None:
                       stacklevel=3)
 
 
-# what a forked worker inherits: its loader and extraction inputs, by token
+# the worker's loader and extraction inputs, set by its initializer
 _STATE: dict[int, tuple] = {}
 _TOKENS = itertools.count()
 
 
-def _start_worker() -> None:
+def _start_worker(token: int, state: tuple) -> None:
     torch.set_num_threads(1)
+    _STATE[token] = state
 
 
 def _extract_frame(token: int, k: int, jobs: list[tuple], silhouettes: list[tuple]) -> dict:
@@ -174,21 +190,34 @@ def _unslim(d: dict):
 
 class _Part:
     """One key of a frame's future in the worker: ``result()`` is its evidence (or its list of
-    silhouettes), or None where the worker had none or failed (the caller then computes it itself)."""
+    silhouettes), or None where the worker had none, is still starting, or failed (the caller then
+    computes it itself)."""
 
-    def __init__(self, frame: Future, key, convert) -> None:
-        self.frame, self.key, self.convert = frame, key, convert
+    def __init__(self, process: EvidenceProcess, frame: Future, key, convert) -> None:
+        self.process, self.frame, self.key, self.convert = process, frame, key, convert
 
     def result(self):
+        if not self.process.usable or (not self.process.warm and not self.frame.done()):
+            return None  # not started yet (or given up): waiting would cost more than extracting
         try:
-            d = self.frame.result()[self.key]
-        except Exception as exc:  # the worker failed or died: the caller extracts the frame itself
+            d = self.frame.result(timeout=WORKER_TIMEOUT_S)[self.key]
+        except Exception as exc:  # the worker failed, died or hung: the caller extracts the frame itself
+            if not isinstance(exc, (TypeError, KeyError)):
+                self.process.usable = False
             _warn_once(exc)
             return None
-        return None if d is None else self.convert(d)
+        self.process.warm = True
+        if d is None:
+            return None
+        TAKEN["extractions"] += 1
+        return self.convert(d)
 
     def cancel(self) -> bool:
         return self.frame.cancel()
+
+
+def _uncrop_all(masks: list) -> list:
+    return [None if m is None else _uncrop(m) for m in masks]
 
 
 class EvidenceProcess:
@@ -198,32 +227,54 @@ class EvidenceProcess:
         loader: the :class:`FrameLoader` of the tracker's image sources.
         backgrounds: ``backgrounds[s][c]``, the background models.
         K: (C, 3, 3) intrinsics.
-        undistort: per camera, the undistortion or None.
+        undistort: per camera, the undistortion (picklable) or None.
+
+    Attributes:
+        warm: the worker has delivered a frame (from then on its frames are waited for).
+        usable: False once the worker failed, died or hung: no more frames go to it.
     """
 
     def __init__(self, loader: FrameLoader, backgrounds, K, undistort) -> None:
         self.token = next(_TOKENS)
-        _STATE[self.token] = (loader, backgrounds, K, tuple(undistort))
-        # forked on the first submit, it inherits _STATE; nothing it needs is pickled
-        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"),
-                                         initializer=_start_worker)
+        self.warm, self.usable = False, True
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["torchtrack.lookahead", "torchtrack.evidence", "torchtrack.io"])
+        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_start_worker,
+                                         initargs=(self.token, (loader, backgrounds, K, tuple(undistort))))
+
+    def ready(self, timeout: float | None = None) -> bool:
+        """Wait until the worker runs (it has started and answered); False when it failed or ``timeout``
+        seconds passed."""
+        try:
+            self._pool.submit(int, 0).result(timeout=timeout)
+        except Exception:
+            return False
+        return True
 
     def submit(self, k: int, jobs: list[tuple], silhouettes: list[tuple] = ()) -> dict:
         """Start frame ``k``'s ``jobs`` ``(key, source, camera, box, settings)`` and whole-frame
         ``silhouettes`` ``(key, source, min_area_px)``: ``{key: part}``, each with ``cancel()`` and
         ``result()``: the :class:`~torchtrack.evidence.CameraEvidence`, or the list of every camera's
         silhouette (H, W) bool (None without an image), or None (compute it yourself)."""
+        if not self.usable:
+            return {}
         try:
             frame = self._pool.submit(_extract_frame, self.token, k, list(jobs), list(silhouettes))
-        except Exception as exc:  # a broken pool, or a process that may not fork: no look-ahead
+        except Exception as exc:  # a broken pool, or a process that may not start: no look-ahead
+            self.usable = False
             _warn_once(exc)
             return {}
-        parts = {job[0]: _Part(frame, job[0], _unslim) for job in jobs}
+        parts = {job[0]: _Part(self, frame, job[0], _unslim) for job in jobs}
         for key, *_ in silhouettes:
-            parts[key] = _Part(frame, key, lambda masks: [None if m is None else _uncrop(m) for m in masks])
+            parts[key] = _Part(self, frame, key, _uncrop_all)
         return parts
 
     def close(self) -> None:
-        """Stop the worker."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
-        _STATE.pop(self.token, None)
+        """Stop the worker (a worker given up is terminated, not waited for)."""
+        if self.usable:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            return
+        processes = list(getattr(self._pool, "_processes", {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for p in processes:
+            p.terminate()

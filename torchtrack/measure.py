@@ -186,7 +186,7 @@ class ImageEvidence:
 
     def _process(self):
         """The :class:`~torchtrack.lookahead.EvidenceProcess`, started on first use; None where
-        ``prefetch`` is not ``"process"``, without a loader, or where no process can be forked."""
+        ``prefetch`` is not ``"process"``, without a loader, or where no worker can start (not on Linux)."""
         from torchtrack.lookahead import EvidenceProcess, process_available
 
         if self.prefetch_mode != "process" or self.loader is None or not process_available():

@@ -40,3 +40,9 @@ def gradcheck64(fn, inputs, **kwargs) -> bool:
         for x in inputs
     )
     return torch.autograd.gradcheck(fn, inputs, **kwargs)
+
+
+def failing_worker(*args, **kwargs):
+    """An evidence worker's task that always fails (``torchtrack.lookahead``'s tests: a worker process
+    imports it by name, so it must live in the package)."""
+    raise RuntimeError("the worker failed")

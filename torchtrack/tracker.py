@@ -386,7 +386,7 @@ class Tracker:
         for c in range(len(self.cameras)):
             if bool((self.cameras.dist[c] != 0).any()):
                 one = self.cameras.subset([c]).to(device="cpu", dtype=torch.float32)
-                undistort[c] = lambda uv, cam=one: cam.undistort_pixels(uv[None].to(torch.float32))[0].to(uv)
+                undistort[c] = _PixelUndistortion(one)
         # the evidence is extracted once per (source, evidence settings): its batch elements share it
         groups: dict[tuple, list[int]] = {}
         for b, cfg in enumerate(self.configs):
@@ -698,6 +698,17 @@ class Tracker:
                         status[b] = "lost"
                         notes[b].append(f"{name}: {100 * f:.0f}% of its visible surface inside the silhouettes")
         return FrameUpdate(state, update, status, notes, mean_nis, support, current, measurement)
+
+
+class _PixelUndistortion:
+    """``uv (N, 2) -> undistorted uv`` of one camera (a class, not a closure: the evidence worker
+    receives it pickled)."""
+
+    def __init__(self, camera) -> None:
+        self.camera = camera
+
+    def __call__(self, uv: torch.Tensor) -> torch.Tensor:
+        return self.camera.undistort_pixels(uv[None].to(torch.float32))[0].to(uv)
 
 
 def _uniform_log_weights(group: torch.Tensor) -> torch.Tensor:
