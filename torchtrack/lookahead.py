@@ -26,10 +26,12 @@ frame itself, and an error that belongs to the input is raised there.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import multiprocessing
 import os
 import sys
+import types
 from concurrent.futures import Future, ProcessPoolExecutor
 
 import torch
@@ -124,6 +126,20 @@ _STATE: dict[int, tuple] = {}
 _TOKENS = itertools.count()
 
 
+@contextlib.contextmanager
+def _without_main():
+    """Start processes as if ``__main__`` were empty: a worker needs nothing of the caller's script,
+    and a fork server's child would otherwise import it again (running a script with no
+    ``if __name__ == "__main__"`` guard a second time)."""
+    main = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        if main is not None:
+            sys.modules["__main__"] = main
+
+
 def _start_worker(token: int, state: tuple) -> None:
     torch.set_num_threads(1)
     _STATE[token] = state
@@ -153,29 +169,35 @@ def _extract_frame(token: int, k: int, jobs: list[tuple], silhouettes: list[tupl
     return out
 
 
+# What goes through the pipe is numpy: torch's own pickling of a tensor between processes puts each
+# one in a shared-memory segment of its own, which cost more than the extraction.
+_TENSOR_FIELDS = ("z", "tangents", "normals_2d", "k_z", "weights", "contour_id", "is_hole")
+
+
 def _crop(mask: torch.Tensor) -> dict:
     """A boolean image as its bounding box's crop (what goes through the pipe)."""
     rows, cols = mask.any(1).nonzero().flatten(), mask.any(0).nonzero().flatten()
     if rows.numel() == 0:
-        return {"shape": tuple(mask.shape), "roi": (0, 0, 0, 0), "crop": mask[:0, :0].clone()}
+        return {"shape": tuple(mask.shape), "roi": (0, 0, 0, 0), "crop": mask[:0, :0].numpy().copy()}
     x0, y0, x1, y1 = int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
-    return {"shape": tuple(mask.shape), "roi": (x0, y0, x1, y1), "crop": mask[y0:y1, x0:x1].clone()}
+    return {"shape": tuple(mask.shape), "roi": (x0, y0, x1, y1), "crop": mask[y0:y1, x0:x1].numpy().copy()}
 
 
 def _uncrop(d: dict) -> torch.Tensor:
     x0, y0, x1, y1 = d["roi"]
     mask = torch.zeros(d["shape"], dtype=torch.bool)
-    mask[y0:y1, x0:x1] = d["crop"]
+    mask[y0:y1, x0:x1] = torch.from_numpy(d["crop"])
     return mask
 
 
 def _slim(e) -> dict:
-    """What the tracking loop reads of a :class:`~torchtrack.evidence.CameraEvidence`, with the silhouette
-    cropped to the processed box (the rest of it is False)."""
+    """What the tracking loop reads of a :class:`~torchtrack.evidence.CameraEvidence`, as numpy, with the
+    silhouette cropped to the processed box (the rest of it is False)."""
     x0, y0, x1, y1 = e.roi
-    return {"shape": tuple(e.silhouette.shape), "roi": e.roi, "crop": e.silhouette[y0:y1, x0:x1].clone(),
-            "z": e.z, "tangents": e.tangents, "normals_2d": e.normals_2d, "k_z": e.k_z, "weights": e.weights,
-            "contour_id": e.contour_id, "is_hole": e.is_hole, "dtype": e.diff.dtype}
+    out = {"shape": tuple(e.silhouette.shape), "roi": e.roi, "crop": e.silhouette[y0:y1, x0:x1].numpy().copy(),
+           "dtype": e.diff.dtype}
+    out.update({name: getattr(e, name).numpy() for name in _TENSOR_FIELDS})
+    return out
 
 
 def _unslim(d: dict):
@@ -183,9 +205,8 @@ def _unslim(d: dict):
     ``curves`` are left empty (the tracking loop does not read them)."""
     from torchtrack.evidence import CameraEvidence
 
-    return CameraEvidence(silhouette=_uncrop(d), diff=torch.zeros(0, 0, dtype=d["dtype"]), roi=d["roi"], z=d["z"],
-                          tangents=d["tangents"], normals_2d=d["normals_2d"], k_z=d["k_z"], weights=d["weights"],
-                          contour_id=d["contour_id"], is_hole=d["is_hole"])
+    return CameraEvidence(silhouette=_uncrop(d), diff=torch.zeros(0, 0, dtype=d["dtype"]), roi=d["roi"],
+                          **{name: torch.from_numpy(d[name]) for name in _TENSOR_FIELDS})
 
 
 class _Part:
@@ -206,7 +227,6 @@ class _Part:
                 self.process.usable = False
             _warn_once(exc)
             return None
-        self.process.warm = True
         if d is None:
             return None
         TAKEN["extractions"] += 1
@@ -242,11 +262,17 @@ class EvidenceProcess:
         self._pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_start_worker,
                                          initargs=(self.token, (loader, backgrounds, K, tuple(undistort))))
 
+    def _delivered(self, frame: Future) -> None:
+        if not frame.cancelled() and frame.exception() is None:
+            self.warm = True
+
     def ready(self, timeout: float | None = None) -> bool:
         """Wait until the worker runs (it has started and answered); False when it failed or ``timeout``
         seconds passed."""
         try:
-            self._pool.submit(int, 0).result(timeout=timeout)
+            with _without_main():  # the first submit starts the worker
+                fut = self._pool.submit(int, 0)
+            fut.result(timeout=timeout)
         except Exception:
             return False
         return True
@@ -259,11 +285,13 @@ class EvidenceProcess:
         if not self.usable:
             return {}
         try:
-            frame = self._pool.submit(_extract_frame, self.token, k, list(jobs), list(silhouettes))
+            with _without_main():  # the first submit starts the worker
+                frame = self._pool.submit(_extract_frame, self.token, k, list(jobs), list(silhouettes))
         except Exception as exc:  # a broken pool, or a process that may not start: no look-ahead
             self.usable = False
             _warn_once(exc)
             return {}
+        frame.add_done_callback(self._delivered)  # warm once any frame is back, taken in time or not
         parts = {job[0]: _Part(self, frame, job[0], _unslim) for job in jobs}
         for key, *_ in silhouettes:
             parts[key] = _Part(self, frame, key, _uncrop_all)
