@@ -15,7 +15,8 @@ runs in a fresh subprocess, so that its peak memory is its own:
 
 With ``--baseline REV`` the same cases also run on commit REV (checked out into a temporary git
 worktree), alternating with this tree's ``--repeats`` times, and every figure is printed with its
-ratio to the baseline's median. Without it, the batches are compared with B = 1.
+ratio to the baseline's median. Without it, the batches are compared with B = 1. Peak memory is the
+tracking process's; the evidence worker, a child of the fork server, is not in it.
 """
 
 from __future__ import annotations
@@ -57,8 +58,6 @@ def _case(session: str, batch: int, threads: int, device: str, config: str | Non
         "per_procedure_s": info["timings"]["per_procedure_s"],
         "wall_s": wall,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        # the evidence worker, forked from this process (its pages shared until either writes them)
-        "worker_peak_rss_mib": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
     }
 
 
@@ -162,7 +161,7 @@ def main() -> int:
                   f"{fps / _median(cli[ref], 'frames_per_s_whole'):>6.2f} {_median(rows, 'peak_rss_mib'):>9.0f}")
     if args.batches:
         print(f"{'batch':<28} {'B':>4} {'frames/s':>9} {'session-frames/s':>17} {'ratio':>6} {'vs B=1':>7} "
-              f"{'peak MiB':>9} {'worker':>7}  split, ms per frame")
+              f"{'peak MiB':>9}  split, ms per frame")
         for name in names:
             one = _median(batch[(name, args.batches[0])], "session_frames_per_s")
             for b in args.batches:
@@ -173,7 +172,7 @@ def main() -> int:
                 split_s = " ".join(f"{k}={1000 * v / n:.1f}" for k, v in split.items())
                 print(f"{name:<28} {b:>4} {_median(rows, 'frames_per_s'):>9.2f} {sfps:>17.2f} "
                       f"{sfps / _median(batch[(ref, b)], 'session_frames_per_s'):>6.2f} {sfps / one:>7.2f} "
-                      f"{_median(rows, 'peak_rss_mib'):>9.0f} {_median(rows, 'worker_peak_rss_mib'):>7.0f}  {split_s}")
+                      f"{_median(rows, 'peak_rss_mib'):>9.0f}  {split_s}")
     return 0
 
 
